@@ -1,0 +1,102 @@
+"""The one parallel-jaw gripper definition and its geometric tests (numpy only).
+
+Everything that needs the gripper's shape reads it from here: ground-truth labels, C2F target
+assignment, the collision filter of the service and the simulated gripper in PyBullet.
+
+Gripper body in the grasp frame (x = approach, y = closing, z = x × y; origin at the centre of
+the closing region), for an opening w:
+
+    closing region   x in [-D/2, D/2]           |y| <= w/2             |z| <= H/2
+    finger (each)    x in [-D/2, D/2]           w/2 < |y| <= w/2 + T    |z| <= H/2
+    palm             x in [-D/2 - P, -D/2)      |y| <= w/2 + T          |z| <= H/2
+
+with D = finger_depth, T = finger_thickness, H = finger_height, P = palm_depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .geometry import Grasps
+
+
+@dataclass(frozen=True)
+class GripperSpec:
+    # The paper's TOYO CHS2-S68 opens to 98.6 mm between the finger pads.
+    max_opening: float = 0.0986
+    # Length of the finger pads along the approach axis: how deep an object can sit in the hand.
+    finger_depth: float = 0.04
+    # Finger size across the closing direction (y) and along z.
+    finger_thickness: float = 0.01
+    finger_height: float = 0.02
+    # Palm: the block that joins the fingers, behind the closing region.
+    palm_depth: float = 0.02
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def outer_width(self) -> float:
+        return self.max_opening + 2 * self.finger_thickness
+
+    def boxes(self, opening: float | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Axis-aligned boxes (lower, upper corners) of the body parts in the grasp frame."""
+        w = self.max_opening if opening is None else float(opening)
+        d, t, h, p = self.finger_depth, self.finger_thickness, self.finger_height, self.palm_depth
+        return {
+            "left_finger": (np.array([-d / 2, w / 2, -h / 2]), np.array([d / 2, w / 2 + t, h / 2])),
+            "right_finger": (np.array([-d / 2, -w / 2 - t, -h / 2]), np.array([d / 2, -w / 2, h / 2])),
+            "palm": (np.array([-d / 2 - p, -w / 2 - t, -h / 2]), np.array([-d / 2, w / 2 + t, h / 2])),
+        }
+
+    def closing_box(self, opening: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        w = self.max_opening if opening is None else float(opening)
+        half = np.array([self.finger_depth / 2, w / 2, self.finger_height / 2])
+        return -half, half
+
+
+DEFAULT_GRIPPER = GripperSpec()
+
+
+def points_in_grasp_frames(points: np.ndarray, grasps: Grasps) -> np.ndarray:
+    """(N, 3) world points -> (M, N, 3) coordinates in each grasp's frame: Rᵀ (p − t)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    return np.einsum("nk,mkj->mnj", points, grasps.rotation) - np.einsum("mk,mkj->mj", grasps.position, grasps.rotation)[:, None, :]
+
+
+def _in_box(local: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    return np.all((local >= lower) & (local <= upper), axis=-1)
+
+
+def _chunks(m: int, n: int, budget: int = 4_000_000):
+    step = max(1, budget // max(n, 1))
+    for start in range(0, m, step):
+        yield slice(start, min(m, start + step))
+
+
+def closing_region_mask(points: np.ndarray, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = None) -> np.ndarray:
+    """(M, N) bool: point n lies in grasp m's closing region (at the given or maximum opening)."""
+    lower, upper = gripper.closing_box(opening)
+    out = np.zeros((len(grasps), len(points)), dtype=bool)
+    for s in _chunks(len(grasps), len(points)):
+        out[s] = _in_box(points_in_grasp_frames(points, grasps[s]), lower, upper)
+    return out
+
+
+def gripper_collides(
+    points: np.ndarray, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = None, margin: float = 0.0
+) -> np.ndarray:
+    """(M,) bool: the open gripper's fingers or palm contain any point (boxes grown by margin)."""
+    boxes = [(lo - margin, hi + margin) for lo, hi in gripper.boxes(opening).values()]
+    out = np.zeros(len(grasps), dtype=bool)
+    if len(points) == 0:
+        return out
+    for s in _chunks(len(grasps), len(points)):
+        local = points_in_grasp_frames(points, grasps[s])
+        hit = np.zeros(local.shape[:2], dtype=bool)
+        for lo, hi in boxes:
+            hit |= _in_box(local, lo, hi)
+        out[s] = hit.any(axis=1)
+    return out

@@ -1,0 +1,94 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from scipy.spatial.transform import Rotation
+
+from model.geometry import (
+    Grasps, ROLL_FLIP, euler_to_matrix, geodesic_angle, matrix_to_euler, matrix_to_quaternion,
+    pairwise_geodesic_angle, pairwise_rotation_distance, pose_to_matrix4, quaternion_to_matrix,
+    rotation_distance, approach_to_angles,
+)
+
+rng = np.random.default_rng(0)
+
+
+def random_angles(n, seed=0):
+    r = np.random.default_rng(seed)
+    return np.stack([r.uniform(-np.pi, np.pi, n), r.uniform(-np.pi / 2, np.pi / 2, n), r.uniform(-np.pi, np.pi, n)], -1)
+
+
+def test_euler_matches_scipy_extrinsic_xyz():
+    angles = random_angles(500)
+    ours = euler_to_matrix(angles)
+    # R = Rz(rz) Ry(ry) Rx(rx) is scipy's intrinsic 'ZYX' with angles (rz, ry, rx).
+    ref = Rotation.from_euler("ZYX", angles[:, ::-1]).as_matrix()
+    np.testing.assert_allclose(ours, ref, atol=1e-12)
+
+
+def test_euler_round_trip_and_approach_axis():
+    angles = random_angles(500, seed=1)
+    back = matrix_to_euler(euler_to_matrix(angles))
+    np.testing.assert_allclose(euler_to_matrix(back), euler_to_matrix(angles), atol=1e-9)
+    np.testing.assert_allclose(back, angles, atol=1e-9)
+    # (r_y, r_z) alone fix the approach axis, the first column.
+    approach = euler_to_matrix(angles)[:, :, 0]
+    np.testing.assert_allclose(approach_to_angles(approach), angles[:, 1:], atol=1e-9)
+
+
+def test_quaternion_matches_scipy_and_round_trips():
+    R = Rotation.random(300, random_state=2).as_matrix()
+    q = matrix_to_quaternion(R)
+    ref = Rotation.from_matrix(R).as_quat()
+    ref = np.where(ref[:, 3:4] < 0, -ref, ref)
+    np.testing.assert_allclose(q, ref, atol=1e-9)
+    np.testing.assert_allclose(quaternion_to_matrix(q), R, atol=1e-9)
+
+
+def test_matrix4_applies_rotation_then_translation():
+    R = Rotation.random(1, random_state=3).as_matrix()[0]
+    t = np.array([0.1, -0.2, 0.3])
+    T = pose_to_matrix4(t, R)
+    p = np.array([0.5, 0.1, -0.4])
+    np.testing.assert_allclose((T @ np.r_[p, 1])[:3], R @ p + t)
+
+
+rotations = st.integers(0, 2**31 - 1).map(lambda s: Rotation.random(random_state=s).as_matrix())
+
+
+@settings(max_examples=200, deadline=None)
+@given(rotations, rotations)
+def test_d_is_half_the_geodesic_angle(R1, R2):
+    d = rotation_distance(R1, R2)
+    assert 0.0 <= d <= np.pi / 2 + 1e-12
+    geo = Rotation.from_matrix(R1 @ R2.T).magnitude()
+    assert d == pytest.approx(geo / 2, abs=1e-6)
+    assert geodesic_angle(R1, R2) == pytest.approx(geo, abs=1e-6)
+
+
+@settings(max_examples=100, deadline=None)
+@given(rotations)
+def test_symmetric_distance_of_roll_flipped_twin_is_zero(R):
+    twin = R @ ROLL_FLIP
+    assert rotation_distance(R, twin, symmetric=True) == pytest.approx(0.0, abs=1e-6)
+    assert rotation_distance(R, twin) == pytest.approx(np.pi / 2, abs=1e-6)  # 180° geodesic
+
+
+def test_pairwise_forms_match_elementwise():
+    A = Rotation.random(7, random_state=4).as_matrix()
+    B = Rotation.random(5, random_state=5).as_matrix()
+    for sym in (False, True):
+        pair = pairwise_rotation_distance(A, B, symmetric=sym)
+        each = rotation_distance(A[:, None], B[None, :], symmetric=sym)
+        assert pair.shape == (7, 5)
+        np.testing.assert_allclose(pair, each, atol=1e-12)
+        np.testing.assert_allclose(pairwise_geodesic_angle(A, B, sym), geodesic_angle(A[:, None], B[None], sym), atol=1e-12)
+
+
+def test_grasps_transform_and_index():
+    g = Grasps.from_euler(rng.normal(size=(4, 3)), random_angles(4, 6), 0.05, [0.1, 0.9, 0.5, 0.3])
+    assert list(g.sorted_by_score().score) == [0.9, 0.5, 0.3, 0.1]
+    R = Rotation.random(random_state=7).as_matrix()
+    moved = g.transformed(R, [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(moved.position, g.position @ R.T + [1, 2, 3])
+    np.testing.assert_allclose(moved.rotation, R @ g.rotation)
+    assert len(g[1:3]) == 2 and len(Grasps.empty()) == 0

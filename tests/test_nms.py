@@ -1,0 +1,60 @@
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from model.geometry import ROLL_FLIP, Grasps, euler_to_matrix
+from model.nms import grasp_nms
+
+
+def make(positions, rotations, scores):
+    return Grasps(np.asarray(positions, float), np.asarray(rotations, float), 0.05, scores)
+
+
+def rot(deg_z):
+    return euler_to_matrix(np.array([0.0, 0.0, np.deg2rad(deg_z)]))
+
+
+def test_near_duplicate_is_removed_and_best_kept():
+    g = make([[0, 0, 0], [0.005, 0, 0]], [rot(0), rot(2)], [0.5, 0.9])
+    kept = grasp_nms(g)
+    assert len(kept) == 1 and kept.score[0] == 0.9
+
+
+def test_roll_flipped_twin_is_removed():
+    R = Rotation.random(random_state=1).as_matrix()
+    g = make([[0, 0, 0], [0, 0, 0.001]], [R, R @ ROLL_FLIP], [0.9, 0.8])
+    assert len(grasp_nms(g)) == 1
+
+
+def test_distinct_grasps_are_kept_in_score_order():
+    # Far apart in translation, or close but rotated well beyond 5° in d (= 10° geodesic).
+    g = make([[0, 0, 0], [0.05, 0, 0], [0, 0, 0.001]], [rot(0), rot(0), rot(30)], [0.2, 0.7, 0.5])
+    kept = grasp_nms(g)
+    assert list(kept.score) == [0.7, 0.5, 0.2]
+
+
+def test_thresholds_are_parameters():
+    # 8° geodesic apart = 4° in d: suppressed at 5°, kept at 3°.
+    g = make([[0, 0, 0], [0, 0, 0]], [rot(0), rot(8)], [0.9, 0.8])
+    assert len(grasp_nms(g, max_angle_deg=5.0)) == 1
+    assert len(grasp_nms(g, max_angle_deg=3.0)) == 2
+    g2 = make([[0, 0, 0], [0.03, 0, 0]], [rot(0), rot(0)], [0.9, 0.8])
+    assert len(grasp_nms(g2)) == 2 and len(grasp_nms(g2, max_distance=0.05)) == 1
+
+
+def test_max_keep_matches_full_nms_prefix():
+    rng = np.random.default_rng(0)
+    n = 2000
+    g = make(rng.uniform(0, 0.1, (n, 3)), Rotation.random(n, random_state=2).as_matrix(), rng.random(n))
+    full = grasp_nms(g)
+    top = grasp_nms(g, max_keep=10)
+    assert len(top) == 10
+    np.testing.assert_array_equal(top.score, full.score[:10])
+    # No two kept grasps are within both thresholds of each other.
+    from model.geometry import within_pose_threshold
+    close = within_pose_threshold(full.position, full.rotation, full.position, full.rotation, 0.02, np.deg2rad(5))
+    np.fill_diagonal(close, False)
+    assert not close.any()
+
+
+def test_empty_input():
+    assert len(grasp_nms(Grasps.empty())) == 0

@@ -1,0 +1,114 @@
+"""The results folder: one JSON line per trial, atomic JSON files, and what a resume needs.
+
+Layout of OUT/:
+    trials.jsonl   one record per finished trial (all tasks), appended and fsynced as it ends
+    run.json       the parameters each task ran with; a rerun must match them to resume
+    summary.json   the figures, recomputed from trials.jsonl at the end of every run
+    report.md, report.html, images/
+A record's `key` ("single/00042") names the trial; a rerun with the same OUT skips keys that are
+already there, so an interrupted run goes on where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+class RunMismatch(ValueError):
+    """OUT holds a run made with other parameters: resuming it would mix two experiments."""
+
+
+def to_jsonable(value):
+    """numpy scalars/arrays -> plain Python, recursively, so every record is valid JSON."""
+    if isinstance(value, dict):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def write_json_atomic(path: Path, data) -> None:
+    """Write to a temporary file in the same folder and rename it: readers never see half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(to_jsonable(data), f, indent=2, sort_keys=True)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+class ResultsStore:
+    def __init__(self, out: Path):
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.trials_path = self.out / "trials.jsonl"
+        self.run_path = self.out / "run.json"
+        self.images = self.out / "images"
+
+    def records(self, task: str | None = None) -> list[dict]:
+        """All finished records (of one task), sorted by key; a torn last line (a kill mid-write) is skipped."""
+        found: dict[str, dict] = {}
+        if self.trials_path.exists():
+            for line in self.trials_path.read_text().splitlines():
+                try:
+                    record = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if task is None or record.get("task") == task:
+                    found[record["key"]] = record  # a later line for a key wins
+        return [found[k] for k in sorted(found)]
+
+    def done_keys(self, task: str | None = None) -> set[str]:
+        return {r["key"] for r in self.records(task)}
+
+    def append(self, record: dict) -> None:
+        line = json.dumps(to_jsonable(record), sort_keys=True)
+        # A torn line from a killed run must not glue onto this one: start on a fresh line.
+        with open(self.trials_path, "a+b") as f:
+            torn = False
+            if f.seek(0, os.SEEK_END) > 0:
+                f.seek(-1, os.SEEK_END)
+                torn = f.read(1) != b"\n"
+            f.write((("\n" if torn else "") + line + "\n").encode())
+            f.flush()
+            os.fsync(f.fileno())
+
+    def check_run(self, task: str, params: dict) -> None:
+        """Record a task's parameters, or refuse to resume with different ones."""
+        runs = json.loads(self.run_path.read_text()) if self.run_path.exists() else {}
+        params = to_jsonable(params)
+        if task in runs and runs[task] != params:
+            diff = {k: (runs[task].get(k), params.get(k)) for k in set(runs[task]) | set(params) if runs[task].get(k) != params.get(k)}
+            raise RunMismatch(
+                f"{self.out} holds a '{task}' run with other parameters (stored, given): {diff}. "
+                f"Use another --out folder, or the same parameters to resume."
+            )
+        runs[task] = params
+        write_json_atomic(self.run_path, runs)
+
+    def load_json(self, name: str, default=None):
+        path = self.out / name
+        return json.loads(path.read_text()) if path.exists() else default

@@ -1,0 +1,174 @@
+"""Runs trials in worker processes, so a crash or a hang costs one trial, not the run.
+
+A task is a module with two functions:
+    setup(config: dict) -> ctx            once per worker process (simulator, HTTP client, ...)
+    run_trial(ctx, spec: dict) -> dict    one trial; returns the record's fields (outcome, ...)
+Each spec has a unique `key` and everything the trial needs, its seed included, so the outcome
+depends on the spec alone, never on which worker ran it or in what order: that is what makes a
+run deterministic under --seed and resumable by key.
+
+Workers are spawned (not forked: PyBullet and HTTP connections do not survive a fork well) and
+kept for many trials. The parent kills a worker whose trial passes the timeout, notices one that
+died (a simulator segfault), records that trial as an error with the reason, and starts a fresh
+worker. An exception inside a trial is an error record too. A ServiceError (the service went
+away) stops the run instead: it is not the trial's fault, so that trial is not recorded and a
+rerun retries it.
+"""
+
+from __future__ import annotations
+
+import importlib
+import multiprocessing as mp
+import time
+import traceback
+import zlib
+from multiprocessing.connection import wait
+
+import numpy as np
+from tqdm import tqdm
+
+from .client import ServiceError
+from .results import ResultsStore
+
+_CTX = mp.get_context("spawn")
+
+
+def trial_seed(seed: int, task: str, index: int) -> int:
+    """The seed of trial `index` of a task: independent streams per (run seed, task, index)."""
+    return int(np.random.SeedSequence([seed, zlib.crc32(task.encode()), index]).generate_state(1)[0])
+
+
+def _worker(conn, task_module: str, config: dict) -> None:
+    task = importlib.import_module(task_module)
+    try:
+        ctx = task.setup(config)
+    except ServiceError as exc:
+        conn.send(("service_error", None, str(exc)))
+        return
+    except Exception:  # a broken setup fails every trial: report it once, clearly
+        conn.send(("setup_error", None, traceback.format_exc(limit=5)))
+        return
+    conn.send(("ready", None, None))
+    while True:
+        spec = conn.recv()
+        if spec is None:
+            return
+        start = time.perf_counter()
+        try:
+            record = task.run_trial(ctx, spec)
+        except ServiceError as exc:
+            conn.send(("service_error", spec["key"], str(exc)))
+            continue
+        except Exception as exc:
+            record = {"outcome": "error", "reason": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=8)}
+        record.setdefault("timings", {})["trial_s"] = time.perf_counter() - start
+        conn.send(("record", spec["key"], record))
+
+
+class _Worker:
+    def __init__(self, task_module: str, config: dict):
+        self.conn, child = _CTX.Pipe()
+        self.process = _CTX.Process(target=_worker, args=(child, task_module, config), daemon=True)
+        self.process.start()
+        child.close()
+        self.ready = False
+        self.spec: dict | None = None
+        self.started = 0.0
+
+    def give(self, spec: dict) -> None:
+        self.spec, self.started = spec, time.monotonic()
+        self.conn.send(spec)
+
+    def stop(self, kill: bool = False) -> None:
+        if kill:
+            self.process.kill()
+        else:
+            try:
+                self.conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        self.process.join(timeout=5)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
+        self.conn.close()
+
+
+class RunAborted(RuntimeError):
+    pass
+
+
+def _full_record(task: str, spec: dict, record: dict) -> dict:
+    # The spec comes first so a record always says what was asked, whatever the trial returned.
+    return {"task": task, **{k: v for k, v in spec.items() if not k.startswith("_")}, **record}
+
+
+def run_trials(
+    task: str,
+    task_module: str,
+    specs: list[dict],
+    config: dict,
+    store: ResultsStore,
+    workers: int = 1,
+    timeout: float = 300.0,
+    progress: bool = True,
+) -> dict:
+    """Run the specs whose keys are not in the store yet; returns counts {done, skipped, errors}."""
+    done = store.done_keys(task)
+    todo = [s for s in specs if s["key"] not in done]
+    counts = {"run": 0, "skipped": len(specs) - len(todo), "errors": 0}
+    if not todo:
+        return counts
+    bar = tqdm(total=len(specs), initial=counts["skipped"], desc=task, unit="trial", disable=not progress, dynamic_ncols=True)
+    queue = list(reversed(todo))  # pop() from the end keeps the spec order
+    pool = [_Worker(task_module, config) for _ in range(min(workers, len(todo)))]
+
+    def finish(spec: dict, record: dict) -> None:
+        store.append(_full_record(task, spec, record))
+        counts["run"] += 1
+        counts["errors"] += record.get("outcome") == "error"
+        bar.update(1)
+        if record.get("outcome") == "error":
+            bar.write(f"{spec['key']}: error: {record.get('reason')}")
+
+    try:
+        while queue or any(w.spec for w in pool):
+            for w in pool:
+                if w.ready and w.spec is None and queue:
+                    w.give(queue.pop())
+            ready = wait([w.conn for w in pool] + [w.process.sentinel for w in pool], timeout=1.0)
+            for i, w in enumerate(pool):
+                replace = None
+                if w.conn in ready:
+                    try:
+                        kind, key, payload = w.conn.recv()
+                    except (EOFError, OSError):
+                        kind, key, payload = "died", None, None
+                    if kind == "ready":
+                        w.ready = True
+                    elif kind == "record":
+                        spec, w.spec = w.spec, None
+                        finish(spec, payload)
+                    elif kind == "service_error":
+                        raise RunAborted(payload)
+                    elif kind == "setup_error":
+                        raise RunAborted(f"{task}: worker setup failed:\n{payload}")
+                    else:
+                        replace = f"worker process died (exit code {w.process.exitcode}; simulator crash?)"
+                elif w.process.sentinel in ready and not w.process.is_alive():
+                    replace = f"worker process died (exit code {w.process.exitcode}; simulator crash?)"
+                elif w.spec is not None and time.monotonic() - w.started > timeout:
+                    replace = f"timeout: trial took more than {timeout:.0f} s"
+                if replace:
+                    spec = w.spec
+                    w.stop(kill=True)
+                    if spec is None and not w.ready:
+                        raise RunAborted(f"{task}: a worker died while starting ({replace})")
+                    if spec is not None:
+                        finish(spec, {"outcome": "error", "reason": replace})
+                    pool[i] = _Worker(task_module, config)
+    finally:
+        for w in pool:
+            w.stop(kill=w.spec is not None)
+        bar.close()
+    return counts

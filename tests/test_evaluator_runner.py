@@ -1,0 +1,84 @@
+"""The evaluator's trial runner and results folder, on real worker processes.
+
+This module is itself the task the workers run (setup / run_trial below): trials that pass,
+raise, kill their process the way a simulator segfault does, or hang past the timeout.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import pytest
+
+from evaluator.results import ResultsStore, RunMismatch
+from evaluator.runner import run_trials, trial_seed
+
+
+def setup(config: dict) -> dict:
+    return {"pid": os.getpid(), **config}
+
+
+def run_trial(ctx: dict, spec: dict) -> dict:
+    action = spec["action"]
+    if action == "raise":
+        raise RuntimeError("broken object")
+    if action == "segfault":
+        os.kill(os.getpid(), signal.SIGSEGV)
+    if action == "hang":
+        time.sleep(60)
+    return {"outcome": "success" if spec["index"] % 2 == 0 else "failure", "pid": ctx["pid"], "seed": trial_seed(ctx["seed"], "t", spec["index"])}
+
+
+def _specs(actions):
+    return [{"key": f"t/{i:03d}", "index": i, "action": a} for i, a in enumerate(actions)]
+
+
+def test_records_errors_crashes_and_timeouts_and_goes_on(tmp_path):
+    store = ResultsStore(tmp_path)
+    specs = _specs(["ok", "raise", "ok", "segfault", "hang", "ok"])
+    counts = run_trials("t", __name__, specs, {"seed": 1}, store, workers=2, timeout=4, progress=False)
+    records = {r["key"]: r for r in store.records("t")}
+    assert counts == {"run": 6, "skipped": 0, "errors": 3}
+    assert [records[f"t/{i:03d}"]["outcome"] for i in (0, 2, 5)] == ["success", "success", "failure"]
+    assert "broken object" in records["t/001"]["reason"] and "Traceback" in records["t/001"]["traceback"]
+    assert "died" in records["t/003"]["reason"] and "-11" in records["t/003"]["reason"]
+    assert records["t/004"]["reason"].startswith("timeout")
+    # every record says what was asked: the spec's fields travel with it
+    assert all(r["task"] == "t" and r["action"] == s["action"] for r, s in zip(store.records("t"), specs))
+
+
+def test_resume_skips_finished_trials_and_is_deterministic(tmp_path):
+    store = ResultsStore(tmp_path)
+    run_trials("t", __name__, _specs(["ok"] * 3), {"seed": 7}, store, workers=1, progress=False)
+    first = {r["key"]: r for r in store.records("t")}
+    counts = run_trials("t", __name__, _specs(["ok"] * 5), {"seed": 7}, store, workers=2, progress=False)
+    assert counts["run"] == 2 and counts["skipped"] == 3
+    lines = store.trials_path.read_text().splitlines()
+    assert len(lines) == 5  # nothing ran twice
+    after = {r["key"]: r for r in store.records("t")}
+    assert all(after[k] == first[k] for k in first)
+    assert len({r["seed"] for r in after.values()}) == 5
+    # the trial seed depends on (seed, task, index) only
+    assert trial_seed(7, "t", 3) == after["t/003"]["seed"] != trial_seed(8, "t", 3)
+
+
+def test_torn_last_line_is_ignored_and_not_glued(tmp_path):
+    store = ResultsStore(tmp_path)
+    store.append({"key": "t/000", "task": "t", "outcome": "success"})
+    with open(store.trials_path, "a") as f:
+        f.write('{"key": "t/001", "task": "t", "outcome": "succ')  # killed mid-write
+    assert [r["key"] for r in store.records()] == ["t/000"]
+    store.append({"key": "t/001", "task": "t", "outcome": "failure"})
+    assert [r["outcome"] for r in store.records()] == ["success", "failure"]
+    assert all(json.loads(line) for line in store.trials_path.read_text().splitlines()[-1:])
+
+
+def test_resume_with_other_parameters_is_refused(tmp_path):
+    store = ResultsStore(tmp_path)
+    store.check_run("single", {"seed": 0, "objects": ["a", "b"]})
+    store.check_run("single", {"seed": 0, "objects": ["a", "b"]})  # same: fine
+    with pytest.raises(RunMismatch, match="seed"):
+        store.check_run("single", {"seed": 1, "objects": ["a", "b"]})

@@ -1,0 +1,71 @@
+# GDN grasp service on CPU. Build context: the repository root.
+#
+#   docker build -f docker/Dockerfile -t gdn-grasp-service .          # torch from the CPU index
+#   docker build -f docker/Dockerfile --build-arg TORCH_SOURCE=wheels .   # torch from docker/wheels/
+#   (the evaluator's image: docker/Dockerfile.eval)
+#
+# Stages: base (python + env) -> build (venv with torch + the project) -> service. Only
+# /opt/venv is carried into the final image: the wheels, pip's caches and the sources stay in
+# the build stage.
+
+ARG PYTHON_IMAGE=python:3.11-slim
+
+FROM ${PYTHON_IMAGE} AS base
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_DEFAULT_TIMEOUT=180 \
+    LANG=C.UTF-8
+
+
+FROM base AS build
+# Where torch comes from: a package index URL (default: PyTorch's CPU-only wheels; the default
+# PyPI torch is a multi-GB CUDA build), or the word `wheels` for the wheel files put in
+# docker/wheels/ (the test does this: `pip download torch==2.13.0 --no-deps -d docker/wheels`).
+ARG TORCH_SOURCE=https://download.pytorch.org/whl/cpu
+# Keep in step with the pin in pyproject.toml (extra `model`).
+ARG TORCH_VERSION=2.13.0
+RUN python -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+COPY docker/wheels/ /tmp/wheels/
+# torch alone first, without its dependencies: a cached layer that survives code changes; the
+# project's install below resolves torch's own dependencies from the index.
+RUN set -eu; \
+    if [ "$TORCH_SOURCE" = wheels ]; then src="--no-index --find-links /tmp/wheels"; \
+    else src="--index-url $TORCH_SOURCE"; fi; \
+    pip install --no-deps $src "torch==${TORCH_VERSION}"
+
+COPY pyproject.toml README.md /src/
+COPY model/ /src/model/
+COPY service/ /src/service/
+COPY evaluator/ /src/evaluator/
+# A regular (non-editable) install: the shipped checkpoint comes along as package data
+# (pyproject: [tool.setuptools.package-data] model = ["checkpoints/**/*"]).
+RUN pip install --find-links /tmp/wheels "/src[service]" \
+ && cd / && python -c "import torch, service.app, model, pathlib; \
+print('torch', torch.__version__, 'cuda', torch.version.cuda); \
+d = pathlib.Path(model.__file__).parent / 'checkpoints' / 'default'; \
+assert d.is_dir() and any(d.iterdir()), f'no shipped checkpoint in {d}'; print('checkpoint', d)"
+
+
+FROM base AS service
+# An unprivileged user that owns nothing but its home; the venv stays root's, read-only to it.
+RUN useradd --system --create-home --home-dir /home/gdn --uid 10001 --user-group \
+        --shell /usr/sbin/nologin gdn
+COPY --from=build /opt/venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+# Not the source folder: `python -m` puts the working directory on sys.path.
+WORKDIR /home/gdn
+# Settings are GDN_* environment variables (service/settings.py); these are the image's.
+ENV GDN_HOST=0.0.0.0 \
+    GDN_PORT=8000 \
+    GDN_DEVICE=cpu
+USER gdn
+EXPOSE 8000
+# Ready = checkpoint loaded and one warm-up pass done (OIP readiness path). No curl in the slim
+# image: python's urllib does the probe. Podman keeps this only with --format docker.
+HEALTHCHECK --interval=10s --timeout=5s --start-period=120s --retries=3 \
+    CMD ["python", "-c", "import os, sys, urllib.request as u; u.urlopen('http://127.0.0.1:%s/v2/health/ready' % os.environ.get('GDN_PORT', '8000'), timeout=4); sys.exit(0)"]
+STOPSIGNAL SIGTERM
+CMD ["python", "-m", "service"]

@@ -25,7 +25,11 @@ RETRY_STATUS = {502, 503, 504}
 
 
 class ServiceError(RuntimeError):
-    """The service is unreachable, not ready, or rejected a request: not a trial's fault."""
+    """The service is unreachable, not ready, or failing (5xx): not a trial's fault, so a run stops."""
+
+
+class RequestRejected(ValueError):
+    """The service refused this request (4xx, e.g. too few points): that trial's problem alone."""
 
 
 @dataclass
@@ -125,10 +129,19 @@ class GraspClient:
         start = time.perf_counter()
         response = self._request("POST", DETECT_PATH, content=body, params=params, headers={"Content-Type": "application/octet-stream"})
         latency = time.perf_counter() - start
+        if 400 <= response.status_code < 500:
+            raise RequestRejected(f"POST {DETECT_PATH} answered {response.status_code}: {_detail(response)}")
         if response.status_code != 200:
-            raise ServiceError(f"POST {DETECT_PATH} answered {response.status_code}: {response.text[:300]}")
+            raise ServiceError(f"POST {DETECT_PATH} answered {response.status_code}: {_detail(response)}")
         data = response.json()
         return Detection(grasps_from_json(data["grasps"]), int(data.get("points_used", len(points))), latency, data.get("timings", {}))
+
+
+def _detail(response: httpx.Response) -> str:
+    try:
+        return str(response.json().get("detail", response.text))[:300]
+    except ValueError:
+        return response.text[:300]
 
 
 def _retry_after(response: httpx.Response, default: float) -> float:
@@ -138,9 +151,9 @@ def _retry_after(response: httpx.Response, default: float) -> float:
         return default
 
 
-def _query_value(value) -> str:
+def _query_value(value) -> str | list[str]:
     if isinstance(value, bool):
         return "true" if value else "false"
-    if isinstance(value, (list, tuple, np.ndarray)):
-        return ",".join(str(float(v)) for v in value)
+    if isinstance(value, (list, tuple, np.ndarray)):  # FastAPI reads a list as a repeated key
+        return [str(float(v)) for v in value]
     return str(value)

@@ -1,0 +1,147 @@
+"""`python -m evaluator` (or `gdn-eval`): judge a running grasp service in PyBullet.
+
+    python -m evaluator single  --trials 100  --out runs/eval
+    python -m evaluator clutter --scenes 10   --out runs/eval
+    python -m evaluator ap --views 1 5 20 --points 2048 1024 512 256 --out runs/eval
+    python -m evaluator all --out runs/eval
+    python -m evaluator report --out runs/eval          # rebuild the report from the folder
+
+Rerunning with the same --out resumes: finished trials are skipped. Exit codes: 0 done,
+2 the service is unreachable / not ready or went away (rerun to resume), 3 bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from pathlib import Path
+
+from .client import DEFAULT_URL, GraspClient, ServiceError
+from .results import ResultsStore, RunMismatch, write_json_atomic
+from .runner import RunAborted, run_trials
+
+# Task name -> module with params(args), specs(args, service), setup, run_trial, summarize(records).
+TASKS = {"ap": "evaluator.ap", "single": "evaluator.single", "clutter": "evaluator.clutter"}
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--url", default=DEFAULT_URL, help="base URL of the grasp service (default %(default)s)")
+    p.add_argument("--out", type=Path, default=Path("runs/eval"), help="results folder; rerun with the same one to resume (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice: same seed, same scenes")
+    p.add_argument("--objects", type=Path, default=None, help="folder of URDF/OBJ/STL objects (default: the validation split)")
+    p.add_argument("--scale", type=float, default=None, help="metres per mesh unit of bare OBJ/STL files in --objects (e.g. 0.001 for mm)")
+    p.add_argument("--max-objects", type=int, default=None, help="use only the first N objects of the set (quick runs)")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default %(default)s)")
+    p.add_argument("--timeout", type=float, default=300.0, help="seconds before a trial is killed and recorded as an error")
+    p.add_argument("--wait-ready", type=float, default=0.0, help="seconds to wait for the service to become ready (default: fail at once)")
+    p.add_argument("--top-k", type=int, default=10, help="grasps asked from /detect per cloud")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _single(p):
+    p.add_argument("--trials", type=int, default=100, help="single-object attempts (the paper: 3000)")
+
+
+def _clutter(p):
+    p.add_argument("--scenes", type=int, default=10, help="clutter scenes")
+    p.add_argument("--scene-objects", type=int, default=7, help="objects dropped per scene (the paper: 7)")
+
+
+def _ap(p):
+    p.add_argument("--dataset", type=Path, default=None, help="dataset folder (manifest.json + objects/); default: built for the object set and cached")
+    p.add_argument("--views", type=int, nargs="+", default=[5], help="fused view counts to sweep at --ref-points, e.g. 1 5 20 (Table 3)")
+    p.add_argument("--points", type=int, nargs="+", default=[2048], help="point counts to sweep at --ref-views, e.g. 2048 1024 512 256 (Table 4)")
+    p.add_argument("--ref-views", type=int, default=5, help="views of the points sweep and of the headline AP (the model card's: 5)")
+    p.add_argument("--ref-points", type=int, default=2048, help="points of the views sweep and of the headline AP (the model card's: 2048)")
+    p.add_argument("--clouds", type=int, default=1, help="clouds per object and setting (different view subsets)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gdn-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, extra, text in [
+        ("ap", [_ap], "grasp AP (AP_H, AP_E) on dataset clouds through /detect"),
+        ("single", [_single], "single-object grasping trials in PyBullet"),
+        ("clutter", [_clutter], "clutter removal scenes in PyBullet"),
+        ("all", [_ap, _single, _clutter], "ap, single and clutter into one report"),
+    ]:
+        p = sub.add_parser(name, help=text)
+        _common(p)
+        for add in extra:
+            add(p)
+    p = sub.add_parser("report", help="rebuild summary.json and the report from a results folder")
+    p.add_argument("--out", type=Path, default=Path("runs/eval"))
+    return parser
+
+
+def summarize(store: ResultsStore, service: dict, seed) -> dict:
+    """Figures of every task the folder holds records of (the report describes the folder)."""
+    summary = {"service": service, "seed": seed}
+    for name in TASKS:
+        records = store.records(name)
+        if records:
+            summary[name] = importlib.import_module(TASKS[name]).summarize(records)
+    return summary
+
+
+def print_summary(summary: dict) -> None:
+    from model.metrics import Rate
+
+    def rate(d):
+        return str(Rate(d["successes"], d["trials"]))
+
+    if "single" in summary:
+        s = summary["single"]
+        print(f"single : success {rate(s['success'])}, errors {s['errors']}")
+    if "clutter" in summary:
+        c = summary["clutter"]
+        print(f"clutter: completion {rate(c['completion'])}, grasp success {rate(c['grasp_success'])}, cleared {c['percent_cleared']:.1%}, errors {c['errors']}")
+    if "ap" in summary:
+        a = summary["ap"]
+        print(f"ap     : AP_H {a['overall']['ap_h']:.1%}, AP_E {a['overall']['ap_e']:.1%} over {a['overall']['clouds']} clouds ({a['reference']['views']} view(s), {a['reference']['points']} points)")
+
+
+def finish(store: ResultsStore, service: dict, seed) -> dict:
+    from .report import write_report
+
+    summary = summarize(store, service, seed)
+    write_json_atomic(store.out / "summary.json", summary)
+    md, page = write_report(store.out, summary)
+    print_summary(summary)
+    print(f"results: {store.out / 'trials.jsonl'}\nsummary: {store.out / 'summary.json'}\nreport : {page} (and {md.name})")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    store = ResultsStore(args.out)
+    if args.command == "report":
+        old = store.load_json("summary.json", {})
+        finish(store, old.get("service", {}), old.get("seed"))
+        return 0
+    tasks = ["ap", "single", "clutter"] if args.command == "all" else [args.command]
+    try:
+        with GraspClient(args.url) as client:
+            info = client.wait_ready(timeout=args.wait_ready)
+        service = {"url": args.url, "model": info.get("model_card", {}).get("name") or info.get("name"), "checkpoint_hash": info.get("checkpoint_hash")}
+        for name in tasks:
+            task = importlib.import_module(TASKS[name])
+            params = {**task.params(args), "seed": args.seed, "checkpoint_hash": service["checkpoint_hash"]}
+            store.check_run(name, params)
+            config = {**params, "url": args.url, "out": str(args.out)}
+            specs = task.specs(args)
+            counts = run_trials(name, TASKS[name], specs, config, store, workers=args.workers, timeout=args.timeout, progress=not args.no_progress)
+            print(f"{name}: {counts['run']} run, {counts['skipped']} already done, {counts['errors']} error(s)", file=sys.stderr)
+    except (ServiceError, RunAborted) as exc:
+        print(f"error: {exc}\nFinished trials are kept in {store.trials_path}; rerun the same command to resume.", file=sys.stderr)
+        return 2
+    except (RunMismatch, ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 3
+    finish(store, service, args.seed)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

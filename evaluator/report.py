@@ -1,0 +1,200 @@
+"""The human report of a results folder: report.md and a self-contained report.html.
+
+Both are rendered from summary.json's figures and trials.jsonl's records, never from state of
+the run, so a report can be rebuilt from a results folder alone (`python -m evaluator report`).
+Plots are matplotlib PNGs, embedded in the HTML as base64 and written next to the Markdown.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: no display on servers and in workers
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .results import ResultsStore, write_text_atomic  # noqa: E402
+
+MAX_BARS = 60  # objects shown in the per-object plot (the worst ones when there are more)
+MAX_IMAGES = 6
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
+def _rate(r: dict) -> str:
+    lo, hi = r["ci95"]
+    return f"{_pct(r['rate'])} ({r['successes']}/{r['trials']}, 95% CI {_pct(lo)}–{_pct(hi)})"
+
+
+# --------------------------------------------------------------------------- plots
+
+
+def plot_per_object(per_object: dict[str, dict], title: str) -> bytes:
+    items = sorted(per_object.items(), key=lambda kv: (kv[1]["rate"], kv[0]))[:MAX_BARS]
+    names = [k for k, _ in items]
+    rate = np.array([v["rate"] for _, v in items])
+    lo = np.array([v["ci95"][0] for _, v in items])
+    hi = np.array([v["ci95"][1] for _, v in items])
+    fig, ax = plt.subplots(figsize=(7, 0.8 + 0.22 * len(items)))
+    y = np.arange(len(items))
+    ax.barh(y, 100 * rate, xerr=100 * np.stack([rate - lo, hi - rate]), color="tab:blue", ecolor="0.4", capsize=2)
+    ax.set_yticks(y, [f"{n} (n={v['trials']})" for n, (_, v) in zip(names, items)], fontsize=7)
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("success % (bars: 95% Wilson interval)")
+    more = len(per_object) - len(items)
+    ax.set_title(title + (f" — {len(items)} lowest of {len(per_object)}" if more > 0 else ""))
+    return _png(fig)
+
+
+def plot_ap_sweep(rows: list[dict], x: str, xlabel: str) -> bytes:
+    rows = sorted(rows, key=lambda r: r[x])
+    xs = [r[x] for r in rows]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(xs, [100 * r["ap_h"] for r in rows], "o-", label="AP_H (2 cm, 5°)")
+    ax.plot(xs, [100 * r["ap_e"] for r in rows], "s-", label="AP_E (2 cm, 10°)")
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(xs, [str(v) for v in xs])
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("AP %")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _png(fig)
+
+
+def plot_latency(latencies_ms: list[float]) -> bytes:
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.hist(latencies_ms, bins=min(40, max(5, len(latencies_ms) // 3)), color="tab:green")
+    ax.set_xlabel("POST /detect round trip (ms)")
+    ax.set_ylabel("requests")
+    p50, p95 = np.percentile(latencies_ms, [50, 95])
+    ax.axvline(p50, color="k", ls="--", lw=1)
+    ax.axvline(p95, color="r", ls=":", lw=1)
+    ax.set_title(f"p50 {p50:.0f} ms, p95 {p95:.0f} ms, n={len(latencies_ms)}")
+    return _png(fig)
+
+
+def detect_latencies_ms(records: list[dict]) -> list[float]:
+    """Every /detect round trip in the records (a clutter scene makes several)."""
+    out = []
+    for r in records:
+        out += [1000 * t for t in r.get("timings", {}).get("detect_s", [])]
+    return out
+
+
+# --------------------------------------------------------------------------- document
+
+
+class _Doc:
+    """Builds the Markdown and the HTML side by side, so they always say the same."""
+
+    def __init__(self, out: Path):
+        self.out, self.md, self.html, self.n_fig = out, [], [], 0
+
+    def heading(self, text: str, level: int = 2) -> None:
+        self.md.append(f"{'#' * level} {text}\n")
+        self.html.append(f"<h{level}>{html.escape(text)}</h{level}>")
+
+    def para(self, text: str) -> None:
+        self.md.append(text + "\n")
+        self.html.append(f"<p>{html.escape(text)}</p>")
+
+    def table(self, header: list[str], rows: list[list]) -> None:
+        self.md.append("| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n" + "".join("| " + " | ".join(map(str, r)) + " |\n" for r in rows))
+        head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+        body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
+        self.html.append(f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>")
+
+    def figure(self, png: bytes, caption: str, name: str | None = None) -> None:
+        self.n_fig += 1
+        name = name or f"fig{self.n_fig:02d}.png"
+        (self.out / "figures").mkdir(exist_ok=True)
+        (self.out / "figures" / name).write_bytes(png)
+        self.md.append(f"![{caption}](figures/{name})\n")
+        b64 = base64.b64encode(png).decode()
+        self.html.append(f'<figure><img src="data:image/png;base64,{b64}" alt="{html.escape(caption)}"><figcaption>{html.escape(caption)}</figcaption></figure>')
+
+    def write(self, title: str) -> tuple[Path, Path]:
+        md_path, html_path = self.out / "report.md", self.out / "report.html"
+        write_text_atomic(md_path, f"# {title}\n\n" + "\n".join(self.md))
+        style = (
+            "body{font-family:sans-serif;max-width:60em;margin:2em auto;padding:0 1em;color:#222}"
+            "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:.25em .6em;text-align:left}"
+            "figure{margin:1em 0}img{max-width:100%}figcaption{font-size:.9em;color:#555}"
+        )
+        page = f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>{style}</style></head><body><h1>{html.escape(title)}</h1>{''.join(self.html)}</body></html>\n"
+        write_text_atomic(html_path, page)
+        return md_path, html_path
+
+
+def _reasons_table(doc: _Doc, reasons: dict[str, int]) -> None:
+    if reasons:
+        doc.table(["failure / error reason", "count"], [[k, v] for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])])
+
+
+def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
+    out = Path(out)
+    store = ResultsStore(out)
+    doc = _Doc(out)
+    svc = summary.get("service", {})
+    doc.para(f"Service {svc.get('url', '?')}, model {svc.get('model', '?')}, checkpoint {str(svc.get('checkpoint_hash', '?'))[:16]}; seed {summary.get('seed')}.")
+
+    if "single" in summary:
+        s = summary["single"]
+        doc.heading("Single object")
+        doc.para(f"Success rate: {_rate(s['success'])}; {s['errors']} trial(s) ended in an error (not counted).")
+        if s["per_object"]:
+            doc.figure(plot_per_object(s["per_object"], "single-object success per object"), "Success per object")
+            doc.table(["object", "success"], [[k, _rate(v)] for k, v in sorted(s["per_object"].items())])
+        _reasons_table(doc, s["reasons"])
+
+    if "clutter" in summary:
+        c = summary["clutter"]
+        doc.heading("Clutter removal")
+        doc.para(
+            f"Completion rate: {_rate(c['completion'])}. Grasp success rate: {_rate(c['grasp_success'])}. "
+            f"Percent cleared: {_pct(c['percent_cleared'])}. {c['errors']} scene(s) ended in an error (not counted)."
+        )
+        if c.get("scenes"):
+            doc.table(["scene", "objects", "removed", "attempts", "outcome"], [[r["key"], r["n_objects"], r["removed"], r["attempts"], r["outcome"]] for r in c["scenes"]])
+        _reasons_table(doc, c["reasons"])
+
+    if "ap" in summary:
+        a = summary["ap"]
+        doc.heading("Grasp AP (the paper's metric)")
+        doc.para(f"Reference setting ({a['reference']['views']} view(s), {a['reference']['points']} points): AP_H {_pct(a['overall']['ap_h'])}, AP_E {_pct(a['overall']['ap_e'])} over {a['overall']['clouds']} clouds; {a['errors']} error(s).")
+        if len(a["views"]) > 1:
+            doc.figure(plot_ap_sweep(a["views"], "views", "fused views"), "AP against the number of views (Table 3)")
+        if a["views"]:
+            doc.table(["views", "points", "AP_H", "AP_E", "clouds"], [[r["views"], r["points"], _pct(r["ap_h"]), _pct(r["ap_e"]), r["clouds"]] for r in a["views"]])
+        if len(a["points"]) > 1:
+            doc.figure(plot_ap_sweep(a["points"], "points", "points per cloud"), "AP against the number of points (Table 4)")
+            doc.table(["views", "points", "AP_H", "AP_E", "clouds"], [[r["views"], r["points"], _pct(r["ap_h"]), _pct(r["ap_e"]), r["clouds"]] for r in a["points"]])
+        doc.table(["object", "AP_H", "AP_E"], [[k, _pct(v["ap_h"]), _pct(v["ap_e"])] for k, v in sorted(a["per_object"].items())])
+        _reasons_table(doc, a["reasons"])
+
+    latencies = detect_latencies_ms(store.records())
+    if latencies:
+        doc.heading("Detection latency")
+        doc.figure(plot_latency(latencies), "POST /detect round-trip latency over all tasks")
+
+    images = sorted(store.images.glob("*.png"))[:MAX_IMAGES] if store.images.exists() else []
+    if images:
+        doc.heading("Executed grasps")
+        for path in images:
+            doc.figure(path.read_bytes(), f"{path.stem}", name=f"grasp_{path.name}")
+    return doc.write("GDN grasp evaluation")

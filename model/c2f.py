@@ -1,0 +1,143 @@
+"""The paper's coarse-to-fine (C2F) grasp representation: encoding, target assignment, decoding.
+
+For a grasp point p (one of the network's M subsampled points) and a coarse orientation cell
+(i, j) of an Ny × Nz grid over (r_y, r_z), the network predicts the 8-vector
+
+    c, Δx, Δy, Δz, Δr_y, Δr_z, cos 2r_x, sin 2r_x
+
+with, for the grasp g = (t, R), R = Rz(r_z) Ry(r_y) Rx(r_x) (DESIGN.md section 2):
+
+    t   = p + (Δx, Δy, Δz) · s          s = half the gripper's maximum opening, the largest
+                                         extent of its closing region from the grasp centre
+    r_y = -π/2 + (i + 1/2 + Δr_y) · π/Ny        Δr_y, Δr_z in [-1/2, 1/2]: residual from the
+    r_z = -π   + (j + 1/2 + Δr_z) · 2π/Nz       centre of the cell (the nearest coarse orientation)
+    r_x = atan2(sin 2r_x, cos 2r_x) / 2         two-fold symmetric: r_x and r_x + π encode alike
+
+The offsets are in the (centred, gravity-aligned) cloud frame rather than the grasp frame so that
+the translation target does not depend on which of the two roll-equivalent frames is used.
+
+Ablations: `c2f=False` is a 1 × 1 grid, one regressed pose per grasp point (S4G-like);
+`cos_roll=False` regresses r_x / (π/2) in channel 6 (roll folded into (-π/2, π/2]), channel 7 unused.
+
+Encoding and target assignment are numpy (they run in the data pipeline); decoding is torch
+(the rotation loss is taken through it and inference uses the same function).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .geometry import Grasps, matrix_to_euler
+from .gripper import DEFAULT_GRIPPER, GripperSpec, closing_region_mask
+
+CHANNELS = 8
+
+
+def translation_scale(gripper: GripperSpec) -> float:
+    return gripper.max_opening / 2
+
+
+def _fold_roll(rx: np.ndarray) -> np.ndarray:
+    """Roll folded into (-π/2, π/2] (the representative that decoding returns)."""
+    return np.pi / 2 - np.mod(np.pi / 2 - rx, np.pi)
+
+
+def encode(points: np.ndarray, grasps: Grasps, grid: tuple[int, int], gripper: GripperSpec = DEFAULT_GRIPPER, cos_roll: bool = True):
+    """Elementwise: grasp k seen from point k. points (K, 3), K grasps -> (i (K,), j (K,), vectors (K, 8)), c = 1."""
+    ny, nz = grid
+    euler = matrix_to_euler(grasps.rotation)
+    rx, ry, rz = euler[:, 0], euler[:, 1], euler[:, 2]
+    fy = (ry + np.pi / 2) / (np.pi / ny)
+    fz = (rz + np.pi) / (2 * np.pi / nz)
+    i = np.clip(np.floor(fy), 0, ny - 1).astype(np.int64)
+    j = np.clip(np.floor(fz), 0, nz - 1).astype(np.int64)
+    vec = np.empty((len(grasps), CHANNELS), dtype=np.float64)
+    vec[:, 0] = 1.0
+    vec[:, 1:4] = (grasps.position - np.asarray(points, dtype=np.float64).reshape(-1, 3)) / translation_scale(gripper)
+    vec[:, 4] = fy - i - 0.5
+    vec[:, 5] = fz - j - 0.5
+    if cos_roll:
+        vec[:, 6], vec[:, 7] = np.cos(2 * rx), np.sin(2 * rx)
+    else:
+        vec[:, 6], vec[:, 7] = _fold_roll(rx) / (np.pi / 2), 0.0
+    return i, j, vec
+
+
+def assign_targets(
+    points: np.ndarray, grasps: Grasps, grid: tuple[int, int], gripper: GripperSpec = DEFAULT_GRIPPER, cos_roll: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """Targets for M grasp points: (M, Ny, Nz, 8) float32 volume and (M, Ny, Nz) bool positives.
+
+    (p, i, j) is positive iff p lies in the closing region (at full opening) of a good ground-truth
+    grasp whose nearest coarse orientation is (i, j); where several grasps claim one (p, i, j) the
+    one with the smallest residual (squared angular residual + squared normalised offset) wins.
+    `grasps` must hold the good grasps only, in the frame of `points`.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    ny, nz = grid
+    target = np.zeros((len(points), ny, nz, CHANNELS), dtype=np.float32)
+    positive = np.zeros((len(points), ny, nz), dtype=bool)
+    if len(grasps) == 0 or len(points) == 0:
+        return target, positive
+    gi, pi = np.nonzero(closing_region_mask(points, grasps, gripper))
+    if len(gi) == 0:
+        return target, positive
+    ci, cj, vec = encode(points[pi], grasps[gi], grid, gripper, cos_roll)  # the K pairs in contact
+    residual = vec[:, 4] ** 2 + vec[:, 5] ** 2 + np.sum(vec[:, 1:4] ** 2, axis=1)
+    cell = (pi * ny + ci) * nz + cj
+    order = np.lexsort((residual, cell))  # by cell, then by residual: the first of each cell wins
+    first = order[np.r_[True, cell[order][1:] != cell[order][:-1]]]
+    target.reshape(-1, CHANNELS)[cell[first]] = vec[first]
+    positive.reshape(-1)[cell[first]] = True
+    return target, positive
+
+
+# --------------------------------------------------------------------------- decoding (torch)
+
+
+def euler_to_matrix_torch(rx: torch.Tensor, ry: torch.Tensor, rz: torch.Tensor) -> torch.Tensor:
+    """Differentiable twin of model.geometry.euler_to_matrix (R = Rz Ry Rx), (...,) -> (..., 3, 3).
+
+    Kept in torch because the rotation loss is taken through it; tests check it against numpy.
+    """
+    cx, sx, cy, sy, cz, sz = torch.cos(rx), torch.sin(rx), torch.cos(ry), torch.sin(ry), torch.cos(rz), torch.sin(rz)
+    rows = [
+        torch.stack([cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx], -1),
+        torch.stack([sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx], -1),
+        torch.stack([-sy, cy * sx, cy * cx], -1),
+    ]
+    return torch.stack(rows, -2)
+
+
+def cell_angles(grid: tuple[int, int], device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(Ny, 1) and (1, Nz) angles of the cell centres (r_y, r_z)."""
+    ny, nz = grid
+    ry = -np.pi / 2 + (torch.arange(ny, dtype=torch.float32, device=device) + 0.5) * (np.pi / ny)
+    rz = -np.pi + (torch.arange(nz, dtype=torch.float32, device=device) + 0.5) * (2 * np.pi / nz)
+    return ry[:, None], rz[None, :]
+
+
+def decode_rotation(vec: torch.Tensor, i: torch.Tensor, j: torch.Tensor, grid: tuple[int, int], cos_roll: bool = True) -> torch.Tensor:
+    """Rotations (..., 3, 3) from 8-vectors (..., 8) at cells (i, j) (integer tensors, broadcastable)."""
+    ny, nz = grid
+    ry = -np.pi / 2 + (i + 0.5 + vec[..., 4]) * (np.pi / ny)
+    rz = -np.pi + (j + 0.5 + vec[..., 5]) * (2 * np.pi / nz)
+    rx = torch.atan2(vec[..., 7], vec[..., 6]) / 2 if cos_roll else vec[..., 6] * (np.pi / 2)
+    return euler_to_matrix_torch(rx, ry, rz)
+
+
+def decode_translation(vec: torch.Tensor, points: torch.Tensor, gripper: GripperSpec = DEFAULT_GRIPPER) -> torch.Tensor:
+    return points + vec[..., 1:4] * translation_scale(gripper)
+
+
+def decode_volume(volume: torch.Tensor, points: torch.Tensor, gripper: GripperSpec = DEFAULT_GRIPPER, cos_roll: bool = True):
+    """Every cell of a (B, M, Ny, Nz, 8) volume -> (positions (B, K, 3), rotations (B, K, 3, 3),
+    scores (B, K)) with K = M·Ny·Nz; `points` (B, M, 3) are the grasp points. Scores are sigmoid(c)."""
+    b, m, ny, nz, _ = volume.shape
+    volume = volume.float()
+    i = torch.arange(ny, device=volume.device).view(1, 1, ny, 1)
+    j = torch.arange(nz, device=volume.device).view(1, 1, 1, nz)
+    rot = decode_rotation(volume, i, j, (ny, nz), cos_roll)
+    pos = decode_translation(volume, points[:, :, None, None, :].float(), gripper)
+    return pos.reshape(b, -1, 3), rot.reshape(b, -1, 3, 3), torch.sigmoid(volume[..., 0]).reshape(b, -1)

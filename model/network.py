@@ -1,0 +1,220 @@
+"""The GDN network (Appendix D): an EdgeConv PointNet++ backbone and a shared-MLP C2F head.
+
+    EdgeConvs([32, 64], k=20) -> Subsample(1024) -> EdgeConvs([128, 128, 256], k=10)
+    -> Subsample(256) -> EdgeConvs([512, 512, 1024], k=10) -> Subsample(64)
+    -> shared MLP (1x1 conv) -> (64, Ny, Nz, 8)
+
+Uniform subsampling is a prefix: the input cloud comes in a uniformly random order (the data
+pipeline and the Detector shuffle it with a seed), so its first n points are a uniform sample, and
+every level's points are a prefix of the level above. The grasp points are the first M inputs,
+which lets targets be assigned before the forward pass.
+
+An EdgeConv layer at level points i with neighbours j (k nearest in xyz, taken from the level
+above for the first layer of a block, PointNet++ style, then within the level) computes
+max_j W_i f_i + W_j f_j + W_p (p_j - p_i), then batch norm and LeakyReLU. This is the DGCNN edge
+function h(f_i, f_j - f_i) reparameterised, so the per-point products are computed once per point
+and only gathered per edge (k times cheaper than an MLP per edge); norm and activation are applied
+after the max, which is the same thing for a positive norm scale and again k times cheaper.
+The neighbour graph is in xyz (static), not in feature space: cheaper, and the paper's point
+levels are spatial. `extractor="pointnet"` drops the W_i f_i term: a PointNet++ set abstraction
+(shared MLP over neighbours' features and relative positions, max-pooled), the backbone ablation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+import torch
+from torch import nn
+
+from .c2f import CHANNELS
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    name: str = "paper"
+    num_points: int = 2048  # input size; the Detector resamples every cloud to it
+    widths: tuple = ((32, 64), (128, 128, 256), (512, 512, 1024))  # EdgeConv widths per block
+    ks: tuple = (20, 10, 10)  # neighbours per block
+    subsample: tuple = (1024, 256, 64)  # points after each block; the last is M, the grasp points
+    head: tuple = (512, 256)  # hidden widths of the shared MLP
+    grid: tuple = (24, 25)  # Ny x Nz coarse orientations
+    extractor: str = "edgeconv"  # or "pointnet" (ablation)
+    c2f: bool = True  # False: one regressed pose per grasp point (a 1 x 1 grid), the S4G-like ablation
+    cos_roll: bool = True  # False: roll regressed directly (ablation)
+    extra: dict = field(default_factory=dict)  # free-form notes carried into config.json
+
+    def __post_init__(self):
+        if len(self.widths) != 3 or len(self.ks) != 3 or len(self.subsample) != 3:
+            raise ValueError("widths, ks and subsample need one entry per block (3)")
+        if self.extractor not in ("edgeconv", "pointnet"):
+            raise ValueError(f"extractor must be 'edgeconv' or 'pointnet', not {self.extractor!r}")
+        levels = (self.num_points, *self.subsample)
+        if any(a < b for a, b in zip(levels, levels[1:])):
+            raise ValueError(f"point levels must not grow: {levels}")
+
+    @property
+    def out_grid(self) -> tuple[int, int]:
+        return tuple(self.grid) if self.c2f else (1, 1)
+
+    @property
+    def num_grasp_points(self) -> int:
+        return self.subsample[-1]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NetConfig":
+        d = dict(d)
+        for key in ("widths",):
+            if key in d:
+                d[key] = tuple(tuple(w) for w in d[key])
+        for key in ("ks", "subsample", "head", "grid"):
+            if key in d:
+                d[key] = tuple(d[key])
+        return cls(**d)
+
+
+CONFIGS = {
+    "paper": NetConfig(),
+    # CPU default: a quarter of the paper's widths in the two deep blocks (about 1/10 of its
+    # multiply-adds), same levels, k and grid; sized so ~45 min of 2 CPU threads sees many epochs.
+    "default": NetConfig(name="default", widths=((32, 64), (64, 64, 128), (128, 128, 256)), head=(256, 256)),
+    # Tests only.
+    "tiny": NetConfig(name="tiny", num_points=256, widths=((8, 16), (16, 16, 32), (32, 32, 64)), ks=(8, 8, 8),
+                      subsample=(128, 64, 16), head=(32,), grid=(6, 5)),
+}
+
+
+def named_config(name: str, **overrides) -> NetConfig:
+    if name not in CONFIGS:
+        raise ValueError(f"unknown network config {name!r}; known: {sorted(CONFIGS)}")
+    return replace(CONFIGS[name], **overrides)
+
+
+def knn(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, Q, 3), (B, S, 3) -> (B, Q, k) indices of the k nearest source points (fp32, no grad)."""
+    with torch.no_grad(), torch.autocast("cpu", enabled=False):
+        q, s = query.float(), source.float()
+        # |q|² is constant along a row, so |s|² - 2 q·s ranks the neighbours: one fused op.
+        d = torch.baddbmm((s * s).sum(-1)[:, None, :], q, s.transpose(1, 2), alpha=-2.0)
+        return d.topk(min(k, s.shape[1]), dim=-1, largest=False, sorted=False).indices
+
+
+def gather(features: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """(B, S, C) features, (B, Q, k) indices -> (B, Q, k, C)."""
+    b, s, c = features.shape
+    flat = index + torch.arange(b, device=index.device).view(b, 1, 1) * s
+    return features.reshape(b * s, c)[flat]
+
+
+def max_over_neighbours(features: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """max_j features[j] over each (B, Q, k) neighbourhood -> (B, Q, C).
+
+    The arg-max is found without autograd and the winners are gathered per channel, so the
+    backward pass scatters B·Q·C gradients instead of B·Q·k·C (the max routes them to one j).
+    """
+    with torch.no_grad():
+        arg = gather(features, index).max(dim=2).indices  # (B, Q, C) position within k
+        winner = index.gather(2, arg)  # (B, Q, C) source index per channel
+    return features.gather(1, winner)
+
+
+class EdgeConv(nn.Module):
+    def __init__(self, c_in: int, c_out: int, edge: bool = True):
+        super().__init__()
+        self.neighbour = nn.Linear(c_in, c_out, bias=False)
+        self.centre = nn.Linear(c_in, c_out, bias=True) if edge else None
+        self.offset = nn.Linear(3, c_out, bias=not edge)
+        self.norm = nn.BatchNorm1d(c_out)
+        self.act = nn.LeakyReLU(0.2)
+
+    def forward(self, f_src, p_src, p_dst, index, f_dst=None):
+        """f_src (B, S, C), p_src (B, S, 3), p_dst (B, Q, 3), index (B, Q, k) -> (B, Q, C_out).
+
+        W_p (p_j - p_i) splits into W_p p_j, maxed with the neighbour term, and -W_p p_i, which is
+        constant over j and so added after the max: no per-edge arithmetic is left but the max.
+        """
+        out = max_over_neighbours(self.neighbour(f_src) + self.offset(p_src), index) - self.offset(p_dst)
+        if self.centre is not None:
+            out = out + self.centre(f_dst)
+        b, q, c = out.shape
+        return self.act(self.norm(out.reshape(b * q, c)).reshape(b, q, c))
+
+
+class GDN(nn.Module):
+    def __init__(self, config: NetConfig):
+        super().__init__()
+        self.config = config
+        edge = config.extractor == "edgeconv"
+        blocks, c_in = [], 3
+        for widths in config.widths:
+            layers = nn.ModuleList()
+            for w in widths:
+                layers.append(EdgeConv(c_in, w, edge))
+                c_in = w
+            blocks.append(layers)
+        self.blocks = nn.ModuleList(blocks)
+        ny, nz = config.out_grid
+        mlp, c = [], 2 * c_in  # local feature of the grasp point + global max over its level
+        for w in config.head:
+            mlp += [nn.Linear(c, w), nn.LayerNorm(w), nn.LeakyReLU(0.2)]
+            c = w
+        self.head = nn.Sequential(*mlp)
+        self.out = nn.Linear(c, ny * nz * CHANNELS)
+        with torch.no_grad():
+            # Focal-loss prior: start every cell at confidence 0.01 so the many negatives do not
+            # swamp the first steps.
+            bias = self.out.bias.view(ny * nz, CHANNELS)
+            bias.zero_()
+            bias[:, 0] = -float(np.log(99.0))
+            if config.cos_roll:
+                bias[:, 6] = 1.0  # roll 0 until learned, keeps atan2 away from its singularity
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3) centred, gravity-aligned, uniformly shuffled cloud -> (B, M, Ny, Nz, 8)."""
+        cfg = self.config
+        if points.dim() != 3 or points.shape[-1] != 3:
+            raise ValueError(f"points must be (B, N, 3), got {tuple(points.shape)}")
+        if points.shape[1] < cfg.subsample[0]:
+            raise ValueError(f"need at least {cfg.subsample[0]} points, got {points.shape[1]}")
+        n_prev = points.shape[1]
+        feats = points
+        levels = (n_prev, *cfg.subsample[:-1])
+        for block, k, n in zip(self.blocks, cfg.ks, levels):
+            p_src, p_dst = points[:, :n_prev], points[:, :n]
+            index = knn(p_dst, p_src, k)
+            feats = block[0](feats, p_src, p_dst, index, feats[:, :n])
+            if len(block) > 1:
+                if n != n_prev:  # the first block runs within its own level: same graph
+                    index = knn(p_dst, p_dst, k)
+                for layer in block[1:]:
+                    feats = layer(feats, p_dst, p_dst, index, feats)
+            n_prev = n
+        m = cfg.subsample[-1]
+        # Subsample(M): each grasp point pools the features of its neighbours in the last level.
+        local = max_over_neighbours(feats, knn(points[:, :m], points[:, :n_prev], cfg.ks[-1]))
+        glob = feats.max(dim=1, keepdim=True).values.expand(-1, m, -1)
+        out = self.out(self.head(torch.cat([local, glob], dim=-1)))
+        ny, nz = cfg.out_grid
+        return out.view(points.shape[0], m, ny, nz, CHANNELS)
+
+
+def count_macs(config: NetConfig) -> int:
+    """Multiply-adds of one forward pass (linear layers and kNN products; elementwise ops left out)."""
+    levels = (config.num_points, *config.subsample[:-1])  # where each block runs
+    macs, c_in = 0, 3
+    for b, (widths, k) in enumerate(zip(config.widths, config.ks)):
+        n, n_src = levels[b], levels[max(b - 1, 0)]
+        macs += 3 * n * n_src + (3 * n * n if len(widths) > 1 else 0)  # kNN distance products
+        for li, w in enumerate(widths):
+            macs += (n_src if li == 0 else n) * c_in * w + n * c_in * w + n * k * 3 * w
+            c_in = w
+    m = config.subsample[-1]
+    c = 2 * c_in
+    for w in config.head:
+        macs += m * c * w
+        c = w
+    return macs + m * c * config.out_grid[0] * config.out_grid[1] * CHANNELS

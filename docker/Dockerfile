@@ -30,11 +30,16 @@ RUN python -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 COPY docker/wheels/ /tmp/wheels/
 # torch alone first, without its dependencies: a cached layer that survives code changes; the
-# project's install below resolves torch's own dependencies from the index.
+# project's install below resolves torch's own dependencies from the index. Then ~190 MB the
+# service never uses go: C++ unit-test binaries and the headers for building extensions (eager
+# CPU inference needs neither; torch_shm_manager stays).
 RUN set -eu; \
     if [ "$TORCH_SOURCE" = wheels ]; then src="--no-index --find-links /tmp/wheels"; \
     else src="--index-url $TORCH_SOURCE"; fi; \
-    pip install --no-deps $src "torch==${TORCH_VERSION}"
+    pip install --no-deps $src "torch==${TORCH_VERSION}"; \
+    t="$(python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/torch"; \
+    rm -rf "$t/test" "$t/include"; \
+    find "$t/bin" -type f ! -name torch_shm_manager -delete
 
 COPY pyproject.toml README.md /src/
 COPY model/ /src/model/

@@ -115,7 +115,7 @@ def stack(podman_env: dict, torch_wheel: Path):
     compose = ["podman-compose", "-p", project, "-f", "compose.yaml"]
 
     t = time.perf_counter()
-    _run([*compose, "build", "service"], env=env, cwd=DOCKER, timeout=1500)
+    _run([*compose, "build", "service"], env=env, cwd=DOCKER, timeout=1500, log=STATE / "last-build.log")
     TIMINGS["image_build_s"] = round(time.perf_counter() - t, 1)
     image = "localhost/gdn-grasp-service:latest"
     size = int(_run(["podman", "image", "inspect", "--format", "{{.Size}}", image], env=env).stdout.strip())
@@ -188,9 +188,8 @@ def _box_cloud(n: int = 2048, seed: int = 0) -> np.ndarray:
 
 def _shipped_weights_hash() -> str | None:
     """sha256 of the shipped checkpoint's weights file, as the service reports it."""
-    folder = ROOT / "model" / "checkpoints" / "default"
-    files = sorted(p for p in folder.glob("*.safetensors")) or sorted(p for p in folder.glob("*.pt"))
-    return hashlib.sha256(files[0].read_bytes()).hexdigest() if files else None
+    weights = ROOT / "model" / "checkpoints" / "default" / "model.safetensors"
+    return hashlib.sha256(weights.read_bytes()).hexdigest() if weights.is_file() else None
 
 
 def test_image_and_compose(stack: dict) -> None:

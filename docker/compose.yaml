@@ -52,7 +52,10 @@ services:
     depends_on:
       service:
         condition: service_healthy
-    command: ["all", "--url", "http://service:8000", "--out", "/home/gdn/results"]
+    # The evaluator also waits for readiness itself (Podman < 4.6 ignores service_healthy).
+    # Another task or a quick run: docker compose --profile eval run --rm eval \
+    #   single --url http://service:8000 --trials 10 --out /home/gdn/results --wait-ready 300
+    command: ["all", "--url", "http://service:8000", "--out", "/home/gdn/results", "--wait-ready", "300"]
     volumes:
       - eval-results:/home/gdn/results
 

@@ -108,6 +108,8 @@ def torch_wheel() -> Path:
 @pytest.fixture(scope="module")
 def stack(podman_env: dict, torch_wheel: Path):
     """Build with podman-compose, bring the compose file up from docker/, yield, tear down."""
+    weights = ROOT / "model" / "checkpoints" / "default" / "model.safetensors"
+    assert weights.is_file(), f"no shipped checkpoint at {weights}: the image would have nothing to serve"
     project = f"gdntest{os.getpid()}"
     port = _free_port()
     env = {**podman_env, "GDN_TORCH_SOURCE": "wheels", "GDN_HOST_PORT": str(port),

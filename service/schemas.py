@@ -1,0 +1,183 @@
+"""Request and response bodies of the HTTP API (pydantic), with the frame convention in their docs.
+
+Limits that depend on the loaded model or on the settings (the fewest and most points, the
+model's maximum opening) are checked in service.inference and written into the OpenAPI document
+by service.openapi; what is fixed lives here.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from annotated_types import Len
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+# Coordinates are metres; a bound keeps arithmetic far from float overflow (a posted 1e300 would
+# turn into inf inside the network) while being far beyond any robot's workspace.
+MAX_ABS_COORDINATE = 1000.0
+MAX_TOP_K = 100
+
+FRAME_DOC = (
+    "Frames and units. Every position is in metres, in the frame of the posted points: grasps "
+    "come back in the same frame as the cloud, nothing is re-centred or re-oriented for the "
+    "caller. Grasp frame (DESIGN.md section 2, as in the GDN paper, GPD and graspnetAPI): "
+    "x axis = approach direction, from the palm towards the object; y axis = closing direction, "
+    "the fingers move along ±y; z = x × y. The origin (`position`) is the centre of the closing "
+    "region: midway between the fingers, at half the finger depth in front of the palm, so the "
+    "point a grasp is 'at' lies inside the open hand. `rotation` is the 3×3 matrix whose "
+    "columns are x (approach), y (closing) and z, written row by row; `quaternion` is the same "
+    "rotation as (x, y, z, w) with w >= 0. A parallel-jaw grasp is two-fold symmetric about its "
+    "approach axis: the grasp rotated by π about x is the same grasp. The network was trained on "
+    "gravity-aligned clouds; `up` says which direction in the posted frame points away from "
+    "gravity, and the service rotates the cloud for the network and the grasps back."
+)
+
+Coordinate = Annotated[
+    float, Field(ge=-MAX_ABS_COORDINATE, le=MAX_ABS_COORDINATE, allow_inf_nan=False, description="metres")
+]
+Vector3 = Annotated[list[Coordinate], Len(3, 3)]
+Point = Annotated[list[Coordinate], Len(3, 3)]
+
+
+class DetectOptions(BaseModel):
+    """Options of one detection. For the binary forms of POST /detect they are query parameters."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    top_k: int = Field(10, ge=1, le=MAX_TOP_K, description="Most grasps to return, best first, after NMS.")
+    workspace_min: Vector3 = Field(
+        [-MAX_ABS_COORDINATE] * 3,
+        description="Lower corner (x, y, z) of an axis-aligned crop box in the frame of the points; "
+        "points outside the box are dropped before detection. Must not exceed workspace_max.",
+    )
+    workspace_max: Vector3 = Field(
+        [MAX_ABS_COORDINATE] * 3, description="Upper corner (x, y, z) of the crop box; see workspace_min."
+    )
+    collision_check: bool = Field(
+        False,
+        description="Drop grasps whose gripper body (fingers and palm, opened to max_opening) "
+        "contains any posted point, including points outside the workspace.",
+    )
+    max_opening: float | None = Field(
+        None,
+        gt=0,
+        description="Widest opening (metres) the caller's gripper allows; grasps that need more are "
+        "dropped. At most the model's gripper opening (GET /v2/models/gdn); default: that opening.",
+    )
+    up: Vector3 = Field(
+        [0.0, 0.0, 1.0],
+        description="Direction opposite to gravity in the frame of the points (any length above 1e-6).",
+    )
+
+
+class _StrictJson(DetectOptions):
+    """JSON bodies are validated strictly (a string is never a number), except that an integral
+    float counts as an integer, as JSON Schema says."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    @field_validator("top_k", mode="before")
+    @classmethod
+    def _integral_float(cls, value):
+        return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+class DetectRequest(_StrictJson):
+    """One point cloud and its options (application/json form of POST /detect)."""
+
+    points: list[Point] = Field(description="The cloud: N points (x, y, z) in metres.")
+
+
+class BatchRequest(_StrictJson):
+    """Several clouds with shared options, run through the network in one pass."""
+
+    clouds: list[list[Point]] = Field(min_length=1, description="Clouds, each N_i points (x, y, z) in metres.")
+
+
+class Grasp(BaseModel):
+    position: list[float] = Field(description="Centre of the closing region (x, y, z), metres, frame of the points.")
+    rotation: list[list[float]] = Field(
+        description="3×3 rotation, rows of the matrix; its columns are approach (x), closing (y) and x × y."
+    )
+    quaternion: list[float] = Field(description="The rotation as a unit quaternion (x, y, z, w), w >= 0.")
+    approach: list[float] = Field(description="Unit approach direction (first column of rotation).")
+    closing: list[float] = Field(description="Unit closing direction (second column of rotation).")
+    width: float = Field(description="Opening the grasp needs, metres.")
+    score: float = Field(description="Confidence; grasps are sorted by it, best first.")
+
+
+class Timings(BaseModel):
+    parse_s: float = Field(description="Reading and validating the request body.")
+    queue_s: float = Field(description="Waiting for a free inference slot.")
+    preprocess_s: float = Field(description="Model preprocessing: gravity alignment, resampling, centring.")
+    network_s: float = Field(description="The network's forward pass (one pass for all clouds of a batch).")
+    decode_nms_s: float = Field(description="Decoding the coarse-to-fine volume, NMS and widths.")
+    collision_s: float = Field(description="Gripper collision check against the cloud (0 when off).")
+    total_s: float = Field(description="Wall time of the request inside the service.")
+
+
+class CloudResult(BaseModel):
+    points_received: int = Field(description="Points posted.")
+    points_in_workspace: int = Field(description="Points inside the workspace box.")
+    points_used: int = Field(
+        description="Points given to the detector (those in the workspace; the network resamples them "
+        "to its input size, config.num_points); 0 when the workspace held fewer than min_points, "
+        "and then no grasps come back."
+    )
+    grasps: list[Grasp] = Field(description="Grasps in the frame of the posted points, best first.")
+
+
+class DetectResponse(CloudResult):
+    model: str
+    checkpoint_hash: str = Field(description="sha256 of the checkpoint's weights file.")
+    timings: Timings
+
+
+class BatchResponse(BaseModel):
+    model: str
+    checkpoint_hash: str = Field(description="sha256 of the checkpoint's weights file.")
+    results: list[CloudResult] = Field(description="One result per posted cloud, in order.")
+    timings: Timings = Field(description="For the whole batch; network_s is the one shared pass.")
+
+
+class ErrorItem(BaseModel):
+    loc: list[str | int] = Field(description="Where the problem is, e.g. ['body', 'points', 3, 1].")
+    msg: str
+    type: str
+
+
+class ErrorResponse(BaseModel):
+    detail: str = Field(description="What is wrong, in words.")
+    errors: list[ErrorItem] = Field([], description="Individual problems (the first few).")
+    request_id: str
+
+
+class Liveness(BaseModel):
+    live: bool
+
+
+class Readiness(BaseModel):
+    ready: bool
+
+
+class TensorMetadata(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int]
+
+
+class ModelMetadata(BaseModel):
+    """Open Inference Protocol model metadata, plus what a GDN user needs to trust the grasps."""
+
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[TensorMetadata]
+    outputs: list[TensorMetadata]
+    checkpoint_hash: str
+    min_points: int
+    max_points: int
+    config: dict[str, Any] = Field(description="The checkpoint's configuration, including the C2F grid.")
+    grid: dict[str, Any] = Field(description="The coarse-to-fine grid: approach intervals and their count.")
+    gripper: dict[str, float] = Field(description="Gripper spec (metres), see model.gripper.GripperSpec.")
+    model_card: dict[str, Any] = Field(description="The checkpoint's model card, with its metrics.")

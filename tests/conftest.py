@@ -1,0 +1,106 @@
+"""Shared fixtures: a real GDN service process on a free port, reached over real HTTP.
+
+For any test that needs the service (the evaluator's end-to-end tests included):
+
+    def test_something(live_server):            # session-scoped: one server for the whole run
+        with live_server.client() as http:      # an httpx.Client with base_url set
+            r = http.post("/detect", json={"points": cloud.tolist(), "top_k": 10})
+        live_server.url                         # "http://127.0.0.1:PORT"
+        live_server.log()                       # the server's stdout+stderr so far
+
+The session server runs `python -m service` with the default settings and the shipped checkpoint,
+except: bound to 127.0.0.1, 1 torch thread (the CPU is shared), and GDN_CHECKPOINT taken from
+the environment when set. For other settings, start a private one (function- or module-scoped):
+
+    with serve(tmp_path, GDN_MAX_CONCURRENT="1", GDN_QUEUE_SIZE="0") as server:
+        ...
+
+`serve` waits for /v2/health/ready (so the checkpoint is loaded and warmed up) and, on exit,
+stops the process with SIGTERM (uvicorn's graceful shutdown), killing it only if it hangs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+READY_TIMEOUT_S = 120.0  # torch import + checkpoint load + warm-up on a busy 2-core machine
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class LiveServer:
+    url: str
+    process: subprocess.Popen
+    log_path: Path
+
+    def client(self, timeout: float = 60.0, **kwargs) -> httpx.Client:
+        return httpx.Client(base_url=self.url, timeout=timeout, **kwargs)
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self, timeout: float = 30.0) -> int:
+        """SIGTERM, then wait; returns the exit code (killed if it does not exit in time)."""
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        return self.process.returncode
+
+
+def start_server(log_dir: Path, **env: str) -> LiveServer:
+    """Start `python -m service` with GDN_* overrides and wait until it is ready."""
+    port = free_port()
+    settings = {"GDN_HOST": "127.0.0.1", "GDN_PORT": str(port), "GDN_TORCH_THREADS": "1", **env}
+    log_path = Path(log_dir) / f"server-{port}.log"
+    with open(log_path, "wb") as log:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "service"], cwd=REPO, env={**os.environ, **settings}, stdout=log, stderr=subprocess.STDOUT
+        )
+    server = LiveServer(f"http://127.0.0.1:{port}", process, log_path)
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise RuntimeError(f"the service exited with {process.returncode} before it was ready:\n{server.log()[-3000:]}")
+        with contextlib.suppress(httpx.TransportError):
+            if httpx.get(server.url + "/v2/health/ready", timeout=2).status_code == 200:
+                return server
+        time.sleep(0.1)
+    server.stop()
+    raise RuntimeError(f"the service was not ready after {READY_TIMEOUT_S:.0f} s:\n{server.log()[-3000:]}")
+
+
+@contextlib.contextmanager
+def serve(log_dir: Path, **env: str):
+    server = start_server(log_dir, **env)
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture(scope="session")
+def live_server(tmp_path_factory) -> LiveServer:
+    """One service process with the default settings for the whole test session."""
+    with serve(tmp_path_factory.mktemp("live_server")) as server:
+        yield server

@@ -1,0 +1,105 @@
+"""Schemathesis against the live service: generated requests, positive and negative, all checks.
+
+The test runs the schemathesis CLI on the live server's /openapi.json (examples, coverage and
+fuzzing phases; positive and negative data; a fixed seed and a bounded number of examples per
+operation). Every response must not be a 5xx and must match the documented status codes,
+content types, headers and schemas; schema-valid requests must be accepted and
+schema-violating ones rejected.
+
+(The CLI rather than the pytest plugin: schemathesis 4.32's fixture-based plugin fails on
+pytest 9, 'Function' object has no attribute '_nodeid'.)
+
+The server runs the real Detector on a small untrained checkpoint ("tiny" network config) made
+here: the HTTP contract does not depend on the weights, and the shipped network's worst cases
+(a max_opening that few grasps fit makes Detector measure widths for every candidate, 10-20 s
+a request on this CPU) would take the run far past a minute.
+
+This module is also the CLI's hooks module (SCHEMATHESIS_HOOKS): two things the schema cannot
+state are taught to the generator rather than excused in the checks. The binary bodies (N×3
+float32, .npy) get strategies that make valid clouds, and positive cases are kept only when they
+respect the cross-field rules the service documents (workspace_min <= workspace_max, `up` not
+zero).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import schemathesis
+from conftest import serve
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+MIN_POINTS = 64  # at least the model's min_points; checked against the live metadata
+MAX_EXAMPLES = 8
+SEED = 20201116
+
+
+def _clouds(max_points: int = 300):
+    coords = st.floats(-1.0, 1.0, allow_nan=False, width=32)
+    return st.integers(MIN_POINTS, max_points).flatmap(lambda n: arrays(np.float32, (n, 3), elements=coords))
+
+
+def _npy(cloud: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, cloud)
+    return buf.getvalue()
+
+
+schemathesis.openapi.media_type("application/octet-stream", _clouds().map(lambda c: c.astype("<f4").tobytes()))
+schemathesis.openapi.media_type("application/x-npy", _clouds().map(_npy))
+
+
+@schemathesis.hook
+def filter_case(context, case):
+    """Positive cases must obey the rules the schema cannot express (service.inference.check_options)."""
+    if case.meta is None or case.meta.generation.mode.is_negative:
+        return True
+    for options in (case.query, case.body):
+        if not isinstance(options, dict):
+            continue
+        lo, hi = options.get("workspace_min"), options.get("workspace_max")
+        if isinstance(lo, list) and isinstance(hi, list) and any(a > b for a, b in zip(lo, hi)):
+            return False
+        up = options.get("up")
+        if isinstance(up, list) and len(up) == 3 and np.linalg.norm(np.asarray(up, dtype=float)) < 1e-6:
+            return False
+    return True
+
+
+@pytest.fixture(scope="module")
+def tiny_server(tmp_path_factory):
+    import torch
+
+    from model.checkpoint import save_checkpoint
+    from model.gripper import DEFAULT_GRIPPER
+    from model.network import GDN, named_config
+
+    torch.manual_seed(0)
+    checkpoint = tmp_path_factory.mktemp("tiny_checkpoint")
+    save_checkpoint(checkpoint, GDN(named_config("tiny")), DEFAULT_GRIPPER, {"name": "untrained-tiny"})
+    with serve(checkpoint, GDN_CHECKPOINT=str(checkpoint)) as server:
+        yield server
+
+
+def test_schemathesis_finds_no_failures(tiny_server, tmp_path):
+    live_server = tiny_server
+    with live_server.client() as http:
+        assert http.get("/v2/models/gdn").json()["min_points"] <= MIN_POINTS
+    cli = Path(sys.executable).parent / "schemathesis"
+    command = [
+        str(cli), "run", live_server.url + "/openapi.json",
+        "--mode", "all", "--phases", "examples,coverage,fuzzing", "--max-examples", str(MAX_EXAMPLES),
+        "--seed", str(SEED), "--workers", "1", "--request-timeout", "60", "--no-shrink",
+        "--report", "junit", "--report-dir", str(tmp_path),
+    ]
+    env = {**os.environ, "SCHEMATHESIS_HOOKS": Path(__file__).stem, "PYTHONPATH": str(Path(__file__).parent)}
+    run = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    print(run.stdout[-6000:])
+    assert run.returncode == 0, f"schemathesis failed (exit {run.returncode}):\n{run.stdout[-12000:]}\n{run.stderr[-3000:]}"

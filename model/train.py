@@ -20,27 +20,25 @@ import time
 from contextlib import nullcontext
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
 from .checkpoint import load_checkpoint, load_train_state, save_checkpoint, save_train_state
-from .data import GraspDataset, training_batch, validation_cloud
-from .detector import Detector
+from .data import GraspDataset, training_batch
+from .evaluate import validate
 from .gripper import DEFAULT_GRIPPER
 from .losses import LossWeights, gdn_loss
-from .metrics import ap_h_e
 from .network import CONFIGS, GDN, named_config
 
 JUSTIFICATION = {
     "default": (
         "Config `default` (CPU-sized): Appendix D's levels (2048 -> 1024 -> 256 -> 64 points), k (20, 10, 10) "
-        "and grid (24 x 25) unchanged; the deep blocks at a quarter (block 2: 64-64-128) and a quarter "
-        "(block 3: 128-128-256) of the paper's widths and a 256-256 head, about 1/4 of the paper's "
-        "multiply-adds, so that the 45-60 min of 2 shared CPU threads this model could be given "
-        "covers several times more epochs than the `paper` config would; the `paper` config is "
-        "trainable with `--config paper`."
+        "and grid (24 x 25) unchanged; the second block at half (64-64-128) and the third at a quarter "
+        "(128-128-256) of the paper's widths, and a 256-256 head: 0.24 instead of 0.94 GMAC per cloud "
+        "(model.network.count_macs) and 1.6 M instead of 4.4 M parameters, because this model gets under an "
+        "hour of 2 CPU threads shared with other work and more epochs buy more than width there; the `paper` "
+        "config is trainable with `--config paper`."
     ),
 }
 
@@ -72,26 +70,6 @@ def parse_args(argv=None):
     p.add_argument("--preliminary", action="store_true", help="mark the card as preliminary")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
-
-
-def validate(model: GDN, dataset: GraspDataset, n_views: int, n_points: int = 2048, max_objects: int = 0, batch: int = 8, seed: int = 0) -> dict:
-    """Mean AP_H / AP_E over the validation objects' fixed clouds, through the Detector's path.
-
-    A cloud too small for the Detector counts as AP 0 (it got no grasps)."""
-    det = Detector(model, DEFAULT_GRIPPER)
-    was_training = model.training
-    model.eval()
-    objs = dataset.objects[: max_objects or None]
-    clouds = [validation_cloud(o, i, n_views, n_points, seed) for i, o in enumerate(objs)]
-    usable = [i for i, c in enumerate(clouds) if len(c) >= det.min_points]
-    ap = np.zeros((len(objs), 2))
-    for s in range(0, len(usable), batch):
-        idx = usable[s : s + batch]
-        for i, d in zip(idx, det.detect_batch([clouds[i] for i in idx], top_k=10)):
-            ap[i] = ap_h_e(d.grasps, objs[i].good)
-    model.train(was_training)
-    return {"ap_h": float(ap[:, 0].mean()), "ap_e": float(ap[:, 1].mean()), "clouds": len(objs), "too_small": len(objs) - len(usable),
-            "views": n_views, "points": n_points}
 
 
 def lr_at(progress: float, base: float) -> float:

@@ -1,0 +1,95 @@
+"""Validation AP of checkpoints: the model card's tables (the shape of the paper's Tables 3-5).
+
+    python -m model.evaluate --checkpoint model/checkpoints/default --data datasets/random_urdfs \
+        [--ablation "no C2F=runs/no_c2f/last" ...] [--write]
+
+AP_H / AP_E (model.metrics) over the validation objects' fixed clouds (model.data.validation_cloud)
+through the Detector, top 10 after NMS: at 1, 5 and 20 views (2048 points) and at 2048, 1024, 512
+and 256 points (5 views). --write stores the tables in the checkpoint's model card.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+
+import numpy as np
+import torch
+
+from .checkpoint import load_checkpoint, write_card
+from .data import GraspDataset, validation_cloud
+from .detector import Detector
+from .gripper import DEFAULT_GRIPPER
+from .metrics import ap_h_e
+from .network import GDN
+
+
+def validate(model: GDN, dataset: GraspDataset, n_views: int, n_points: int = 2048, max_objects: int = 0, batch: int = 8, seed: int = 0,
+             gripper=DEFAULT_GRIPPER) -> dict:
+    """Mean AP_H / AP_E over the validation objects' fixed clouds, through the Detector's path.
+
+    A cloud too small for the Detector counts as AP 0 (it got no grasps)."""
+    det = Detector(model, gripper)
+    was_training = model.training
+    model.eval()
+    objs = dataset.objects[: max_objects or None]
+    clouds = [validation_cloud(o, i, n_views, n_points, seed) for i, o in enumerate(objs)]
+    usable = [i for i, c in enumerate(clouds) if len(c) >= det.min_points]
+    ap = np.zeros((len(objs), 2))
+    for s in range(0, len(usable), batch):
+        idx = usable[s : s + batch]
+        for i, d in zip(idx, det.detect_batch([clouds[i] for i in idx], top_k=10)):
+            ap[i] = ap_h_e(d.grasps, objs[i].good)
+    model.train(was_training)
+    return {"ap_h": float(ap[:, 0].mean()), "ap_e": float(ap[:, 1].mean()), "clouds": len(objs), "too_small": len(objs) - len(usable),
+            "views": n_views, "points": n_points}
+
+
+def tables(model: GDN, dataset: GraspDataset, max_objects: int = 0, gripper=DEFAULT_GRIPPER) -> dict:
+    views = [validate(model, dataset, v, 2048, max_objects, gripper=gripper) for v in (1, 5, 20)]
+    points = [validate(model, dataset, 5, n, max_objects, gripper=gripper) for n in (2048, 1024, 512, 256)]
+    return {"views": views, "points": points}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--max-objects", type=int, default=0, help="at most this many validation objects (0: all)")
+    p.add_argument("--ablation", action="append", default=[], metavar="NAME=DIR", help="checkpoints for the ablation table")
+    p.add_argument("--ablation-note", default="")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--write", action="store_true", help="store the results in the checkpoint's model card")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    dataset = GraspDataset(args.data, "val")
+    model, gripper, card, _ = load_checkpoint(args.checkpoint)
+    t0 = time.time()
+    result = tables(model, dataset, args.max_objects, gripper)
+    result["note"] = (f"{result['views'][0]['clouds']} validation objects of {args.data} (manifest sha256 "
+                      f"{dataset.manifest_sha256[:12]}), one fixed cloud each; command: "
+                      f"`{shlex.join(['python', '-m', 'model.evaluate', *(sys.argv[1:] if argv is None else argv)])}`")
+    result["wall_time_s"] = time.time() - t0
+    rows = []
+    for spec in args.ablation:
+        name, _, path = spec.partition("=")
+        if not path:
+            raise ValueError(f"--ablation takes NAME=DIR, got {spec!r}")
+        m, g, c, _ = load_checkpoint(path)
+        r = validate(m, dataset, 5, 2048, args.max_objects, gripper=g)
+        rows.append({"variant": name, "ap_h": r["ap_h"], "ap_e": r["ap_e"], "steps": c.get("steps"),
+                     "wall_time_s": round(float(c.get("wall_time_s", 0.0))), "command": c.get("command", "")})
+    print(json.dumps({"evaluation": result, "ablation": rows}, indent=2))
+    if args.write:
+        card["evaluation"] = result
+        if rows:
+            card["ablation"] = {"rows": rows, "note": args.ablation_note}
+        write_card(args.checkpoint, card)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

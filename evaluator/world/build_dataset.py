@@ -1,0 +1,254 @@
+"""The dataset builder: labelled grasps and rendered views per object, in the docs/contracts.md format.
+
+    python -m evaluator.world.build_dataset --out datasets/random_urdfs --split all --workers 2
+    python -m evaluator.world.build_dataset --out DIR --objects my_meshes/ --scale 0.001 --split all
+
+Per object (seeded by --seed and the object's name, so any subset gives the same files):
+load and check the mesh -> drop it on the table and let it rest -> label grasps on the full mesh
+(labels.LabelParams) -> render 20 depth views around it -> objects/NAME.npz (tmp file + rename).
+
+Resumable: an object whose .npz exists is skipped; a broken mesh is recorded (failures.jsonl)
+with its reason and the build goes on. manifest.json is written last, with "complete": true,
+once every requested object is done or recorded as failed. A folder built with other parameters
+is refused (build_params.json), so one folder never mixes two settings.
+`--limit N` keeps at most N objects in all, drawn from the train and val lists in the 4:1 ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+import traceback
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+GENERATOR_VERSION = "gdn-world-1"
+N_VIEWS = 20
+
+
+def object_seed(seed: int, name: str) -> int:
+    """A per-object seed that depends only on the build seed and the object's name."""
+    return int.from_bytes(hashlib.sha256(f"{seed}:{name}".encode()).digest()[:4], "little")
+
+
+def build_params(args) -> dict:
+    from model.gripper import DEFAULT_GRIPPER
+
+    from . import camera, physics
+    from .labels import LABELLER_VERSION, LabelParams
+
+    return {
+        "objects": args.objects,
+        "scale": args.scale,
+        "split": args.split,
+        "limit": args.limit,
+        "n_views": args.views,
+        "max_points_per_view": args.max_view_points,
+        "depth_noise_sigma_at_1m": args.noise,
+        "labels": asdict(replace(LabelParams(), seed=0)) | {"labeller_version": LABELLER_VERSION, "seed": "per object: object_seed(seed, name)"},
+        "intrinsics": camera.DEFAULT_INTRINSICS.to_dict(),
+        "view_sampling": asdict(camera.ViewSampling()),
+        "workspace": [v.tolist() for v in camera.WORKSPACE],
+        "table_clearance": camera.TABLE_CLEARANCE,
+        "gripper": DEFAULT_GRIPPER.to_dict(),
+        "physics": {k: getattr(physics, k) for k in dir(physics) if k.isupper()},
+    }
+
+
+def select_objects(args) -> list[tuple]:
+    """[(spec, split)] for the requested object set, split and limit."""
+    from . import objects
+
+    if args.objects == "random_urdfs":
+        specs = {s.name: s for s in objects.random_urdfs_objects()}
+        split = {k: objects.split_names(k) for k in ("train", "val")}
+    else:
+        specs = {s.name: s for s in objects.folder_objects(args.objects, scale=args.scale)}
+        made = objects.make_split(list(specs), seed=0)
+        split = {"train": made["train"], "val": made["val"]}
+    wanted = ["train", "val"] if args.split == "all" else [args.split]
+    if args.split not in ("train", "val", "all"):
+        raise SystemExit(f"--split must be train, val or all, not {args.split!r}")
+    chosen = {k: split[k] for k in wanted}
+    if args.limit is not None:
+        if args.split == "all":
+            n_val = min(len(chosen["val"]), max(1, round(args.limit / 5))) if args.limit > 1 else 0
+            chosen = {"train": chosen["train"][: args.limit - n_val], "val": chosen["val"][:n_val]}
+        else:
+            chosen = {k: v[: args.limit] for k, v in chosen.items()}
+    return [(specs[n], k) for k in wanted for n in chosen[k]]
+
+
+def build_object(spec, split: str, out: str, params: dict, seed: int) -> dict:
+    """Builds one object's file; returns its manifest record or {"name", "reason"} on failure."""
+    from . import camera, objects, scene
+    from .labels import LabelParams, cached_labels
+
+    s = object_seed(seed, spec.name)
+    sc = None
+    try:
+        model = objects.load_object(spec)
+        sc = scene.make_single_object_scene(model, seed=s)
+        pose = sc.pose(sc.bodies[0])
+        if pose[2] < -0.01 or np.linalg.norm(pose[:2]) > 0.2:
+            raise objects.BrokenMeshError(f"{spec.name}: did not come to rest on the table (pose {np.round(pose[:3], 3).tolist()})")
+        lp = {k: v for k, v in params["labels"].items() if k in LabelParams.__dataclass_fields__}
+        labels = cached_labels(model, pose, LabelParams(**(lp | {"seed": s})))
+        views = camera.views_around(pose[:3], params["n_views"], seed=s)
+        noise = params["depth_noise_sigma_at_1m"]
+        clouds = camera.render_views(
+            sc.client, views, noise_seed=(s if noise > 0 else None), noise_sigma_at_1m=noise,
+            max_points_per_view=params["max_points_per_view"], seed=s,
+        )
+    except objects.BrokenMeshError as e:
+        return {"name": spec.name, "reason": str(e)}
+    except Exception as e:  # a crash in one object must not stop the build: record it
+        return {"name": spec.name, "reason": f"{type(e).__name__}: {e} | {traceback.format_exc(limit=3)}"}
+    finally:
+        if sc is not None:
+            sc.close()
+    g = labels.grasps
+    offsets = np.concatenate([[0], np.cumsum([len(c) for c in clouds])]).astype(np.int64)
+    arrays = {
+        "grasp_position": g.position.astype(np.float32),
+        "grasp_rotation": g.rotation.astype(np.float32),
+        "grasp_width": g.width.astype(np.float32),
+        "grasp_good": labels.good.astype(bool),
+        "view_points": np.concatenate(clouds).astype(np.float32) if clouds else np.zeros((0, 3), np.float32),
+        "view_offsets": offsets,
+        "camera_pose": views.astype(np.float32),
+        "object_pose": pose.astype(np.float64),
+    }
+    path = Path(out) / "objects" / f"{spec.name}.npz"
+    tmp = path.with_name(f".{spec.name}.tmp{os.getpid()}.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)  # atomic: a file that exists is whole
+    return record(spec.name, split, path)
+
+
+def record(name: str, split: str, path: Path) -> dict:
+    with np.load(path) as z:
+        good = z["grasp_good"]
+        n_views = len(z["view_offsets"]) - 1
+    return {"name": name, "split": split, "file": f"objects/{path.name}", "n_good": int(good.sum()), "n_bad": int((~good).sum()), "n_views": int(n_views)}
+
+
+def _work(job):
+    return build_object(*job)
+
+
+def _init_worker():
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def write_json_atomic(path: Path, data) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def build(args) -> dict:
+    from tqdm import tqdm
+
+    out = Path(args.out)
+    (out / "objects").mkdir(parents=True, exist_ok=True)
+    params = build_params(args)
+    pfile = out / "build_params.json"
+    # Which objects (split, limit) may change between runs, so a folder can grow; what goes into
+    # each object's file may not.
+    per_object = {k: v for k, v in json.loads(json.dumps(params)).items() if k not in ("split", "limit")}
+    if pfile.exists():
+        old = json.loads(pfile.read_text())
+        if old["params"] != per_object or old["seed"] != args.seed:
+            raise SystemExit(f"{out} was built with other parameters or seed ({pfile}); use another --out")
+    else:
+        write_json_atomic(pfile, {"params": per_object, "seed": args.seed})
+    jobs = select_objects(args)
+    ffile = out / "failures.jsonl"
+    failures = {}
+    if ffile.exists():
+        for line in ffile.read_text().splitlines():
+            if line.strip():
+                f = json.loads(line)
+                failures[f["name"]] = f
+    done, todo = {}, []
+    for spec, split in jobs:
+        path = out / "objects" / f"{spec.name}.npz"
+        if path.exists():
+            done[spec.name] = record(spec.name, split, path)
+        elif spec.name not in failures:
+            todo.append((spec, split, str(out), params, args.seed))
+    t0 = time.time()
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="objects", unit="obj", file=sys.stderr)
+    if args.workers > 1:
+        ctx = mp.get_context("spawn")  # fresh interpreters: no forked PyBullet state, env applies
+        pool = ctx.Pool(args.workers, initializer=_init_worker, maxtasksperchild=50)
+        results = pool.imap_unordered(_work, todo)
+    else:
+        pool, results = None, map(_work, todo)
+    try:
+        for res in results:
+            if "reason" in res:
+                failures[res["name"]] = res
+                with open(ffile, "a") as fh:
+                    fh.write(json.dumps(res) + "\n")
+            else:
+                done[res["name"]] = res
+            bar.update(1)
+            bar.set_postfix(failed=len(failures))
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+    order = {spec.name: i for i, (spec, _) in enumerate(jobs)}
+    wanted = set(order)
+    manifest = {
+        "generator_version": GENERATOR_VERSION,
+        "params": params,
+        "seed": args.seed,
+        "complete": all(n in done or n in failures for n in wanted),
+        "objects": sorted((r for n, r in done.items() if n in wanted), key=lambda r: order[r["name"]]),
+        "failures": [{"name": f["name"], "reason": f["reason"]} for n, f in sorted(failures.items()) if n in wanted],
+        "build_seconds_this_run": round(time.time() - t0, 1),
+    }
+    write_json_atomic(out / "manifest.json", manifest)
+    return manifest
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True, help="dataset folder (created; resumed when it exists)")
+    ap.add_argument("--split", default="all", help="train, val or all (default all)")
+    ap.add_argument("--objects", default="random_urdfs", help="random_urdfs (default) or a folder of URDF/OBJ/STL files")
+    ap.add_argument("--scale", type=float, default=None, help="metres per mesh unit for bare OBJ/STL files")
+    ap.add_argument("--limit", type=int, default=None, help="at most N objects in all (train:val kept 4:1 with --split all)")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--views", type=int, default=N_VIEWS)
+    ap.add_argument("--max-view-points", type=int, default=2048, help="each view's cloud is subsampled to at most this (seeded)")
+    ap.add_argument("--noise", type=float, default=0.0, help="depth noise sigma at 1 m, metres (0: none)")
+    args = ap.parse_args(argv)
+    if args.workers < 1 or (args.limit is not None and args.limit < 1) or args.views < 1:
+        ap.error("--workers, --limit and --views must be positive")
+    return args
+
+
+def main(argv=None) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    args = parse_args(argv)
+    m = build(args)
+    print(f"{args.out}: {len(m['objects'])} objects, {len(m['failures'])} failures, complete={m['complete']}")
+    for f in m["failures"]:
+        print(f"  failed {f['name']}: {f['reason'].splitlines()[0][:200]}")
+
+
+if __name__ == "__main__":
+    main()

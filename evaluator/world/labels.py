@@ -1,0 +1,269 @@
+"""Ground-truth grasps of one object, GPG-style, on its full mesh (world frame, numpy only).
+
+Candidates (all seeded):
+1. surface points with outward normals are sampled on the outer mesh surface (`ObjectModel`);
+2. at an anchor point the closing axis is the normal tilted by a random angle (up to
+   `max_tilt_deg`, so both antipodal and non-antipodal candidates arise), the approach axis a
+   random direction orthogonal to it (not from below the table), and a random hand depth;
+3. the hand is re-centred between the outermost object points of its closing region, as
+   closing fingers would meet the object.
+Rejected (neither good nor bad): the open gripper (fingers at maximum opening and palm, boxes
+grown by `collision_margin`) collides with the object, or with it along the straight approach
+from the pre-grasp pose `backoff` behind; any part of the hand dips below the table top; fewer
+than `min_enclosed` object points in the closing region. Collision and enclosure are exactly
+`model.gripper.gripper_collides` and `closing_region_mask`, the service's own filters.
+Label: good when both contact patches (object points within `patch` of each finger's first
+contact) have a mean normal inside the friction cone of half-angle atan(mu) about the closing
+line; bad otherwise. `width` is the opening the grasp needs (distance between the contacts).
+
+`label_object(model, pose, params)` returns a `Labels`; `cached_labels` caches it per object,
+pose and parameters (same seed, same labels).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from model.geometry import Grasps, rotation_from_approach_closing
+from model.gripper import DEFAULT_GRIPPER, GripperSpec, closing_region_mask, gripper_collides
+
+from .objects import ObjectModel, cache_dir, spec_key
+from .scene import object_pose_matrix
+
+LABELLER_VERSION = 1
+
+
+@dataclass(frozen=True)
+class LabelParams:
+    mu: float = 0.5  # friction coefficient of the antipodal test (the sim's finger-object mu)
+    n_points: int = 1200  # surface points for collision, enclosure and contacts (~5 mm apart)
+    n_coarse: int = 250  # of them, the subset for the cheap first pass
+    n_anchors: int = 1500  # anchor points per round
+    n_approach: int = 4  # approach directions tried per anchor
+    max_tilt_deg: float = 45.0  # closing axis drawn within this angle of the anchor's normal
+    collision_margin: float = 0.002  # m: the hand's boxes grow by this for the collision test
+    table_clearance: float = 0.003  # m: the hand stays this far above the table top
+    backoff: float = 0.05  # m: pre-grasp distance behind the grasp along the approach
+    min_enclosed: int = 10  # object points the closing region must hold
+    patch: float = 0.002  # m: contact patch depth
+    target_good: int = 500  # stop sampling once this many good grasps are found
+    max_bad: int = 300  # keep at most this many bad ones (seeded subsample)
+    batch: int = 250  # hands per full check
+    max_rounds: int = 4
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Labels:
+    grasps: Grasps  # world frame; score = 1 for good, 0 for bad
+    good: np.ndarray  # (G,) bool
+    n_candidates: int  # candidates sampled in all (before rejection)
+
+    @property
+    def n_good(self) -> int:
+        return int(self.good.sum())
+
+    @property
+    def n_bad(self) -> int:
+        return int((~self.good).sum())
+
+
+def _perpendicular_basis(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors orthogonal to each row of v and to each other."""
+    helper = np.where(np.abs(v[:, [0]]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
+    e1 = np.cross(v, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    return e1, np.cross(v, e1)
+
+
+def _hand_corners(grasps: Grasps, gripper: GripperSpec) -> np.ndarray:
+    """(M, 24, 3) world corners of the open hand's boxes."""
+    corners = []
+    for lo, hi in gripper.boxes().values():
+        for mask in np.ndindex(2, 2, 2):
+            corners.append(np.where(np.array(mask, dtype=bool), hi, lo))
+    local = np.array(corners)  # (24, 3)
+    return np.einsum("mij,kj->mki", grasps.rotation, local) + grasps.position[:, None, :]
+
+
+def _candidates(points, normals, rng, params: LabelParams, gripper: GripperSpec, table_z: float | None, max_tilt_deg: float) -> Grasps:
+    n = params.n_anchors * params.n_approach
+    idx = rng.integers(len(points), size=n)
+    anchor, normal = points[idx], normals[idx]
+    # Closing axis: the normal tilted by a random angle about a random perpendicular axis.
+    e1, e2 = _perpendicular_basis(normal)
+    tilt = np.deg2rad(max_tilt_deg) * np.sqrt(rng.uniform(size=(n, 1)))  # uniform over the cap's area
+    phi = rng.uniform(0, 2 * np.pi, size=(n, 1))
+    closing = np.cos(tilt) * normal + np.sin(tilt) * (np.cos(phi) * e1 + np.sin(phi) * e2)
+    # Approach: a random direction orthogonal to the closing axis within 90° of the most downward
+    # one there is (on a table, hands come from the upper half-space; any when closing is vertical).
+    f1, f2 = _perpendicular_basis(closing)
+    down = np.array([0.0, 0.0, -1.0]) + closing[:, [2]] * closing  # -z minus its closing component
+    down_ok = np.linalg.norm(down, axis=1, keepdims=True) > 1e-3
+    f1 = np.where(down_ok, down / np.maximum(np.linalg.norm(down, axis=1, keepdims=True), 1e-9), f1)
+    f2 = np.cross(closing, f1)
+    psi = rng.uniform(-np.pi / 2, np.pi / 2, size=(n, 1))
+    approach = np.cos(psi) * f1 + np.sin(psi) * f2
+    # The anchor lies on the +y side of the open hand, a random way in (a hand set wide
+    # around the anchor would take in far parts of the object too), at a random hand depth.
+    d = gripper.finger_depth / 2 - 0.004
+    depth = rng.uniform(-d, d, size=(n, 1))
+    inset = rng.uniform(0.005, gripper.max_opening / 2 - 0.006, size=(n, 1))
+    centre = anchor - closing * inset + approach * depth
+    keep = approach[:, 2] < 0.3  # approaches from below the table would hit it anyway
+    g = Grasps(centre[keep], rotation_from_approach_closing(approach[keep], closing[keep]), gripper.max_opening, 0.0)
+    if table_z is not None:
+        # Cheap pre-filter before any point test: re-centring later moves the hand by at most
+        # half the opening along the closing axis, so this only drops hands that must hit the table.
+        # Hands from above may still be pulled back (_pull_back), so only the others are dropped.
+        slack = np.abs(g.closing[:, 2]) * gripper.max_opening / 2
+        clear = _hand_corners(g, gripper)[:, :, 2].min(1) + slack > table_z + params.table_clearance
+        g = g[np.flatnonzero(clear | (g.approach[:, 2] < -0.1))]
+    return g
+
+
+def _local_y(points: np.ndarray, grasps: Grasps) -> np.ndarray:
+    """(M, N) coordinate of each point along each grasp's closing axis."""
+    return points @ grasps.closing.T - np.sum(grasps.position * grasps.closing, axis=1)  # (N, M)
+
+
+def _extremes(mask: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return np.where(mask, y, -np.inf).max(1), np.where(mask, y, np.inf).min(1)
+
+
+def _pull_back(g: Grasps, gripper: GripperSpec, table_z: float, clearance: float) -> np.ndarray:
+    """Moves hands that dip below the table back along their approach (as GPG pushes a hand only
+    as deep as it is free); returns which hands are now clear of the table (g is changed)."""
+    deficit = table_z + clearance - _hand_corners(g, gripper)[:, :, 2].min(1)
+    az = g.approach[:, 2]
+    movable = az < -0.1  # approaching from above: backing off raises the hand
+    delta = np.where((deficit > 0) & movable, deficit / np.maximum(-az, 1e-9), 0.0)
+    g.position = g.position - delta[:, None] * g.approach
+    return (deficit <= 0) | (movable & (delta <= gripper.finger_depth))
+
+
+def _recentre(points: np.ndarray, g: Grasps, gripper: GripperSpec, min_enclosed: int):
+    """Centres each hand between the outermost enclosed points along its closing axis; returns
+    the hands that enclose enough points (g is changed) and their masks before the move."""
+    mask = closing_region_mask(points, g, gripper)
+    ok = mask.sum(1) >= min_enclosed
+    ymax, ymin = _extremes(mask, _local_y(points, g).T)
+    shift = np.where(ok, (np.where(ok, ymax, 0) + np.where(ok, ymin, 0)) / 2, 0.0)
+    g.position = g.position + g.closing * shift[:, None]
+    return ok
+
+
+def _collision_free(points, g: Grasps, gripper: GripperSpec, params: LabelParams, table_z: float | None, shifts) -> np.ndarray:
+    """The open hand is free of the object (and the table) at each shift back along the approach."""
+    ok = np.ones(len(g), dtype=bool)
+    for s in shifts:
+        idx = np.flatnonzero(ok)
+        if len(idx) == 0:
+            break
+        back = Grasps(g.position[idx] - s * g.approach[idx], g.rotation[idx], g.width[idx], 0.0)
+        free = ~gripper_collides(points, back, gripper, margin=params.collision_margin)
+        if table_z is not None:
+            free &= _hand_corners(back, gripper)[:, :, 2].min(1) > table_z + params.table_clearance - 1e-9
+        ok[idx] = free
+    return ok
+
+
+def _feasible(points, g: Grasps, params: LabelParams, gripper: GripperSpec, table_z: float | None) -> Grasps:
+    """The hands that, centred on what they enclose and pushed only as deep as the table allows,
+    are free of the object and the table at the grasp and along the approach."""
+    g = g[np.flatnonzero(_recentre(points, g, gripper, params.min_enclosed))]
+    if table_z is not None:
+        g = g[np.flatnonzero(_pull_back(g, gripper, table_z, params.table_clearance))]
+    # Shifts spaced by no more than the palm depth sweep the whole straight approach path.
+    step = min(gripper.palm_depth, gripper.finger_depth)
+    shifts = np.unique(np.append(np.arange(0.0, params.backoff, step), params.backoff))
+    g = g[np.flatnonzero(_collision_free(points, g, gripper, params, table_z, shifts))]
+    # Pulling back changed what the fingers meet: centre once more and re-check the grasp pose.
+    g = g[np.flatnonzero(_recentre(points, g, gripper, params.min_enclosed))]
+    return g[np.flatnonzero(_collision_free(points, g, gripper, params, table_z, [0.0]))]
+
+
+def _label_batch(points, normals, g: Grasps, params: LabelParams, gripper: GripperSpec, table_z: float | None):
+    """Full check of candidate hands and their antipodal labels."""
+    g = _feasible(points, g, params, gripper, table_z)
+    # Contacts: the outermost enclosed points on each side and the patches behind them.
+    mask = closing_region_mask(points, g, gripper)
+    y = _local_y(points, g).T
+    ymax, ymin = _extremes(mask, y)
+    left = mask & (y >= ymax[:, None] - params.patch)
+    right = mask & (y <= ymin[:, None] + params.patch)
+    n_left = left.astype(np.float64) @ normals  # summed normals of each patch, (M, 3)
+    n_right = right.astype(np.float64) @ normals
+    cos_cone = np.cos(np.arctan(params.mu))
+    cos_l = np.sum(n_left * g.closing, 1) / np.maximum(np.linalg.norm(n_left, axis=1), 1e-12)
+    cos_r = -np.sum(n_right * g.closing, 1) / np.maximum(np.linalg.norm(n_right, axis=1), 1e-12)
+    good = (cos_l >= cos_cone) & (cos_r >= cos_cone)
+    g.width = ymax - ymin
+    g.score = good.astype(np.float64)
+    return g, good
+
+
+def label_object(model: ObjectModel, pose: np.ndarray | None = None, params: LabelParams = LabelParams(),
+                 gripper: GripperSpec = DEFAULT_GRIPPER, table_z: float | None = 0.0) -> Labels:
+    """Labelled grasps of the object resting at pose ((7,) position + quaternion; None: object
+    frame, no table) in the world frame. Deterministic for the same inputs."""
+    rng = np.random.default_rng(params.seed)
+    pts, nrm = model.sample_surface(params.n_points, seed=params.seed)
+    if pose is not None:
+        R, t = object_pose_matrix(pose)
+        pts, nrm = pts @ R.T + t, nrm @ R.T
+    else:
+        table_z = None
+    goods, bads, n_cand, n_good, n_bad = [], [], 0, 0, 0
+    for _ in range(params.max_rounds):
+        # Once there are enough bad grasps, tilt less: the candidates are then mostly antipodal
+        # (only what is sampled changes; every label is still decided by the same test).
+        tilt = params.max_tilt_deg if n_bad < params.max_bad else np.rad2deg(np.arctan(params.mu))
+        g = _candidates(pts, nrm, rng, params, gripper, table_z, tilt)
+        n_cand += params.n_anchors * params.n_approach
+        # A coarse pass on a random subset of the points (the sample is in random order) drops
+        # most hopeless hands cheaply; survivors are checked in full, batch by batch, until
+        # there are enough of both classes.
+        g = _feasible(pts[: params.n_coarse], g, params, gripper, table_z)
+        for start in range(0, len(g), params.batch):
+            b, good = _label_batch(pts, nrm, g[np.arange(start, min(start + params.batch, len(g)))], params, gripper, table_z)
+            goods.append(b[np.flatnonzero(good)])
+            bads.append(b[np.flatnonzero(~good)])
+            n_good, n_bad = n_good + int(good.sum()), n_bad + int((~good).sum())
+            if n_good >= params.target_good and n_bad >= params.max_bad:
+                break
+        if n_good >= params.target_good:
+            break
+    good_g, bad_g = Grasps.concatenate(goods), Grasps.concatenate(bads)
+    if len(good_g) > params.target_good:
+        good_g = good_g[np.sort(rng.choice(len(good_g), params.target_good, replace=False))]
+    if len(bad_g) > params.max_bad:
+        bad_g = bad_g[np.sort(rng.choice(len(bad_g), params.max_bad, replace=False))]
+    grasps = Grasps.concatenate([good_g, bad_g])
+    return Labels(grasps, np.arange(len(grasps)) < len(good_g), n_cand)
+
+
+def cached_labels(model: ObjectModel, pose: np.ndarray, params: LabelParams = LabelParams(),
+                  gripper: GripperSpec = DEFAULT_GRIPPER) -> Labels:
+    """label_object, cached on disk per object, pose, parameters and gripper."""
+    blob = json.dumps([spec_key(model.spec), np.round(pose, 9).tolist(), params.to_dict(), gripper.to_dict(), LABELLER_VERSION])
+    path = cache_dir() / "labels" / f"{model.name}-{hashlib.sha256(blob.encode()).hexdigest()[:16]}.npz"
+    if path.exists():
+        with np.load(path) as z:
+            return Labels(Grasps(z["position"], z["rotation"], z["width"], z["good"].astype(float)), z["good"], int(z["n_candidates"]))
+    labels = label_object(model, pose, params, gripper)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
+    g = labels.grasps
+    np.savez(tmp, position=g.position, rotation=g.rotation, width=g.width, good=labels.good, n_candidates=labels.n_candidates)
+    os.replace(tmp, path)
+    return labels

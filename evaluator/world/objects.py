@@ -1,0 +1,349 @@
+"""Object sets: where meshes come from, their train/val split, their geometry and PyBullet bodies.
+
+An object is named by an `ObjectSpec` (name, mesh file, scale in metres per mesh unit, mass).
+Sources:
+- `random_urdfs_objects()`: PyBullet's bundled 1,000 procedurally generated objects (3-15 cm);
+- `folder_objects(folder, scale=...)`: any folder of URDF, OBJ or STL files (users' own objects).
+  A URDF brings its own mesh scale and mass; a bare OBJ/STL needs the scale stated explicitly.
+
+The split is by object identity, 4:1, and committed in `evaluator/data/split.json` so it never
+drifts (`split_names("train")`; regenerate with `python -m evaluator.world.objects --make-split`).
+
+`load_object(spec)` turns a spec into an `ObjectModel` (the "object frame" is the mesh's axes
+with the origin moved to the centre of mass, so a PyBullet base pose is the object pose):
+- `mesh`: the full triangle mesh (trimesh), for labels and surface checks;
+- `parts`: convex pieces for physics. Concave meshes are never handed to PyBullet as one convex
+  hull: each connected component that is convex stays itself, a concave one is decomposed with
+  CoACD; the pieces are cached as one multi-object OBJ, which PyBullet loads as a compound.
+- `sample_surface(n, seed)`: points and outward normals on the *outer* surface (faces hidden
+  inside another component, as in random_urdfs' overlapping cubes, are not surface).
+A mesh that cannot serve raises `BrokenMeshError` with the reason; the dataset builder records it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+import trimesh
+
+from . import physics
+
+DATA_DIR = Path(__file__).resolve().parent.parent / "data"
+SPLIT_FILE = DATA_DIR / "split.json"
+MESH_SUFFIXES = (".obj", ".stl")
+GEOMETRY_VERSION = 1  # bump when the cached pieces would change
+MIN_EXTENT, MAX_EXTENT = 0.005, 0.5  # metres: outside this the scale (units) is surely wrong
+CONVEX_RATIO = 0.95  # a component whose volume is >= this share of its hull counts as convex
+
+
+class BrokenMeshError(ValueError):
+    """The mesh cannot be used as an object; the message says why."""
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    name: str
+    mesh_path: str
+    scale: float  # metres per mesh unit
+    mass: float = 0.1  # kg
+    friction: float = physics.OBJECT_FRICTION
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# --------------------------------------------------------------------------- object sets
+
+
+def random_urdfs_dir() -> Path:
+    import pybullet_data
+
+    return Path(pybullet_data.getDataPath()) / "random_urdfs"
+
+
+def random_urdfs_objects() -> list[ObjectSpec]:
+    """The 1,000 bundled random_urdfs objects, named by their folder ('000' ... '999')."""
+    root = random_urdfs_dir()
+    return [spec_from_urdf(u) for u in sorted(root.glob("*/*.urdf"))]
+
+
+def spec_from_urdf(urdf: str | os.PathLike, name: str | None = None) -> ObjectSpec:
+    """The first collision mesh of a URDF (its scale and the link's mass)."""
+    urdf = Path(urdf)
+    try:
+        root = ET.parse(urdf).getroot()
+    except (OSError, ET.ParseError) as e:
+        raise BrokenMeshError(f"{urdf}: unreadable URDF ({e})") from e
+    mesh = root.find(".//collision/geometry/mesh")
+    if mesh is None:  # (an Element without children is falsy, so no `or` here)
+        mesh = root.find(".//visual/geometry/mesh")
+    if mesh is None or not mesh.get("filename"):
+        raise BrokenMeshError(f"{urdf}: no collision or visual mesh")
+    scale = [float(s) for s in (mesh.get("scale") or "1 1 1").split()]
+    if len(set(scale)) != 1:
+        raise BrokenMeshError(f"{urdf}: non-uniform mesh scale {scale} is not supported")
+    mass_el = root.find(".//inertial/mass")
+    mass = float(mass_el.get("value")) if mass_el is not None else 0.1
+    fric_el = root.find(".//contact/lateral_friction")
+    friction = float(fric_el.get("value")) if fric_el is not None else physics.OBJECT_FRICTION
+    return ObjectSpec(name or urdf.stem, str(urdf.parent / mesh.get("filename")), scale[0], mass, friction)
+
+
+def folder_objects(folder: str | os.PathLike, scale: float | None = None, mass: float = 0.1) -> list[ObjectSpec]:
+    """Every URDF, OBJ and STL file in a folder (recursively), sorted by path.
+
+    OBJ/STL files need `scale` (metres per mesh unit, e.g. 0.001 for millimetres); a mesh that a
+    URDF in the same folder already names is taken once, through its URDF.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"object folder {folder} does not exist")
+    specs, by_urdf = [], set()
+    for urdf in sorted(folder.rglob("*.urdf")):
+        spec = spec_from_urdf(urdf, name=str(urdf.relative_to(folder).with_suffix("")).replace(os.sep, "_"))
+        specs.append(spec)
+        by_urdf.add(Path(spec.mesh_path).resolve())
+    meshes = [m for m in sorted(folder.rglob("*")) if m.suffix.lower() in MESH_SUFFIXES and m.resolve() not in by_urdf]
+    if meshes and scale is None:
+        raise ValueError(f"{folder} holds bare meshes ({meshes[0].name}, ...): pass scale= (metres per mesh unit)")
+    for m in meshes:
+        specs.append(ObjectSpec(str(m.relative_to(folder).with_suffix("")).replace(os.sep, "_"), str(m), float(scale), mass))
+    if not specs:
+        raise ValueError(f"{folder} holds no URDF, OBJ or STL files")
+    return specs
+
+
+# --------------------------------------------------------------------------- split
+
+
+def make_split(names: list[str], seed: int = 0, val_fraction: float = 0.2) -> dict:
+    """A 4:1 split by object identity: a seeded permutation, the last fifth is validation."""
+    names = sorted(names)
+    order = np.random.default_rng(seed).permutation(len(names))
+    n_val = int(round(val_fraction * len(names)))
+    val = sorted(names[i] for i in order[:n_val])
+    train = sorted(names[i] for i in order[n_val:])
+    return {"object_set": "pybullet_data/random_urdfs", "seed": seed, "val_fraction": val_fraction, "train": train, "val": val}
+
+
+def split_names(split: str, split_file: str | os.PathLike = SPLIT_FILE) -> list[str]:
+    """Object names of 'train', 'val' or 'all' (train then val) from the committed split."""
+    data = json.loads(Path(split_file).read_text())
+    if split == "all":
+        return data["train"] + data["val"]
+    if split not in ("train", "val"):
+        raise ValueError(f"split must be train, val or all, not {split!r}")
+    return data[split]
+
+
+def split_of(name: str, split_file: str | os.PathLike = SPLIT_FILE) -> str:
+    data = json.loads(Path(split_file).read_text())
+    return "val" if name in set(data["val"]) else "train"
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def cache_dir() -> Path:
+    """Where derived geometry and labels are cached: $GDN_WORLD_CACHE or ~/.cache/gdn-grasp/world."""
+    d = Path(os.environ.get("GDN_WORLD_CACHE", Path.home() / ".cache" / "gdn-grasp" / "world"))
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def spec_key(spec: ObjectSpec) -> str:
+    """A short hash naming everything derived from this spec (name, file, scale, mass)."""
+    stat = Path(spec.mesh_path).stat() if Path(spec.mesh_path).exists() else None
+    blob = json.dumps([spec.to_dict(), stat.st_size if stat else None, GEOMETRY_VERSION], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+@dataclass
+class ObjectModel:
+    spec: ObjectSpec
+    mesh: trimesh.Trimesh  # object frame (origin at the centre of mass), metres
+    parts: list[np.ndarray]  # vertices of convex pieces, object frame
+    collision_file: str  # cached multi-object OBJ of the pieces
+    visual_file: str  # cached OBJ of the full mesh in the object frame
+    inertia: np.ndarray = field(default_factory=lambda: np.ones(3))  # principal-axis-free diagonal, kg m²
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    def inside(self, points: np.ndarray, tol: float = 1e-4) -> np.ndarray:
+        """(N,) bool: strictly inside some convex piece (by more than tol)."""
+        points = np.asarray(points, dtype=np.float64)
+        out = np.zeros(len(points), dtype=bool)
+        for eq in self._equations():
+            out |= np.all(points @ eq[:, :3].T + eq[:, 3] < -tol, axis=1)
+        return out
+
+    def _equations(self) -> list[np.ndarray]:
+        if not hasattr(self, "_eqs"):
+            self._eqs = [_hull_equations(v) for v in self.parts]
+        return self._eqs
+
+    def sample_surface(self, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """n points on the outer surface with outward unit normals, seeded (object frame)."""
+        rng = np.random.default_rng(seed)
+        pts, nrm = np.zeros((0, 3)), np.zeros((0, 3))
+        for _ in range(8):  # hidden faces are rejected, so draw until there are enough
+            sp, fi = trimesh.sample.sample_surface(self.mesh, 2 * n, seed=int(rng.integers(2**31)))
+            keep = ~self.inside(sp)
+            pts = np.concatenate([pts, sp[keep]])
+            nrm = np.concatenate([nrm, self.mesh.face_normals[fi[keep]]])
+            if len(pts) >= n:
+                break
+        return pts[:n], nrm[:n]
+
+
+def _hull_equations(vertices: np.ndarray) -> np.ndarray:
+    """(F, 4) outward plane equations n·x + d = 0 of the convex hull of vertices."""
+    from scipy.spatial import ConvexHull
+
+    return ConvexHull(vertices).equations
+
+
+def load_object(spec: ObjectSpec) -> ObjectModel:
+    """Loads, checks, recentres and decomposes a mesh (pieces cached); raises BrokenMeshError."""
+    path = Path(spec.mesh_path)
+    if not path.is_file():
+        raise BrokenMeshError(f"{spec.name}: mesh file {path} does not exist")
+    if not (spec.scale > 0 and np.isfinite(spec.scale)):
+        raise BrokenMeshError(f"{spec.name}: scale must be a positive number, not {spec.scale}")
+    try:
+        mesh = trimesh.load(path, force="mesh", process=True)
+    except Exception as e:  # trimesh raises many kinds on garbage input
+        raise BrokenMeshError(f"{spec.name}: cannot read {path.name} ({type(e).__name__}: {e})") from e
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise BrokenMeshError(f"{spec.name}: {path.name} holds no triangles")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise BrokenMeshError(f"{spec.name}: {path.name} has non-finite vertices")
+    mesh.apply_scale(spec.scale)
+    ext = mesh.extents
+    if ext.max() > MAX_EXTENT or ext.min() < MIN_EXTENT * 0.2 or ext.max() < MIN_EXTENT:
+        raise BrokenMeshError(f"{spec.name}: extents {np.round(ext, 4).tolist()} m are implausible; is the scale {spec.scale} right?")
+
+    key = spec_key(spec)
+    cdir = cache_dir() / "geometry"
+    cdir.mkdir(parents=True, exist_ok=True)
+    parts_file = cdir / f"{spec.name}-{key}.npz"
+    if parts_file.exists():
+        with np.load(parts_file) as z:
+            parts = [z[k] for k in sorted(z.files, key=lambda s: int(s[1:]))]
+    else:
+        parts = _convex_parts(mesh, spec.name)
+        _atomic_savez(parts_file, **{f"p{i}": v for i, v in enumerate(parts)})
+
+    # Centre of mass and inertia of the union of the pieces (overlaps counted once), seeded Monte Carlo.
+    com, inertia = _mass_properties(parts, spec.mass, mesh.bounds)
+    mesh.apply_translation(-com)
+    parts = [v - com for v in parts]
+    model = ObjectModel(spec, mesh, parts, "", "", inertia)
+    model.collision_file = _write_obj(cdir / f"{spec.name}-{key}-collision.obj", parts)
+    model.visual_file = _write_obj(cdir / f"{spec.name}-{key}-visual.obj", [mesh.vertices], [mesh.faces])
+    return model
+
+
+def _convex_parts(mesh: trimesh.Trimesh, name: str) -> list[np.ndarray]:
+    parts = []
+    for comp in mesh.split(only_watertight=False):
+        if len(comp.faces) < 4:
+            continue
+        hull = comp.convex_hull
+        if comp.is_watertight and hull.volume > 0 and comp.volume >= CONVEX_RATIO * hull.volume:
+            parts.append(np.asarray(hull.vertices))
+            continue
+        try:
+            import coacd
+
+            pieces = coacd.run_coacd(coacd.Mesh(comp.vertices, comp.faces), threshold=0.05, seed=0)
+            parts.extend(np.asarray(v) for v, _ in pieces)
+        except ImportError as e:
+            raise BrokenMeshError(f"{name}: concave component needs CoACD (pip install gdn-grasp[eval])") from e
+    if not parts:
+        raise BrokenMeshError(f"{name}: no component with volume")
+    return parts
+
+
+def _mass_properties(parts: list[np.ndarray], mass: float, bounds: np.ndarray, n: int = 40000) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(bounds[0], bounds[1], size=(n, 3))
+    inside = np.zeros(n, dtype=bool)
+    for v in parts:
+        eq = _hull_equations(v)
+        inside |= np.all(pts @ eq[:, :3].T + eq[:, 3] <= 0, axis=1)
+    if inside.sum() < 100:
+        raise BrokenMeshError("the mesh encloses (almost) no volume")
+    q = pts[inside]
+    com = q.mean(0)
+    d = q - com
+    inertia = mass * np.array([np.mean(d[:, 1] ** 2 + d[:, 2] ** 2), np.mean(d[:, 0] ** 2 + d[:, 2] ** 2), np.mean(d[:, 0] ** 2 + d[:, 1] ** 2)])
+    return com, inertia
+
+
+def _write_obj(path: Path, vertex_sets: list[np.ndarray], face_sets: list[np.ndarray] | None = None) -> str:
+    """One OBJ with an 'o' block per piece (PyBullet loads a multi-object OBJ as a compound)."""
+    if path.exists():
+        return str(path)
+    lines, base = [], 1
+    for i, v in enumerate(vertex_sets):
+        f = face_sets[i] if face_sets is not None else trimesh.convex.convex_hull(v).faces
+        lines.append(f"o part{i}")
+        lines.extend(f"v {a:.7f} {b:.7f} {c:.7f}" for a, b, c in v)
+        lines.extend(f"f {a + base} {b + base} {c + base}" for a, b, c in f)
+        base += len(v)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, path)
+    return str(path)
+
+
+def _atomic_savez(path: Path, **arrays) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------- PyBullet bodies
+
+
+def spawn(client: int, model: ObjectModel, position=(0, 0, 0), orientation=(0, 0, 0, 1)) -> int:
+    """A dynamic body of the object (compound of its convex pieces) at a pose; returns its id."""
+    col = p.createCollisionShape(p.GEOM_MESH, fileName=model.collision_file, physicsClientId=client)
+    vis = p.createVisualShape(p.GEOM_MESH, fileName=model.visual_file, rgbaColor=[0.8, 0.5, 0.2, 1], physicsClientId=client)
+    if col < 0:
+        raise BrokenMeshError(f"{model.name}: PyBullet could not build a collision shape")
+    body = p.createMultiBody(model.spec.mass, col, vis, list(position), list(orientation), physicsClientId=client)
+    p.changeDynamics(
+        body, -1, lateralFriction=model.spec.friction, spinningFriction=physics.SPINNING_FRICTION,
+        rollingFriction=physics.ROLLING_FRICTION, localInertiaDiagonal=list(model.inertia), physicsClientId=client,
+    )
+    return body
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Object sets: write the committed random_urdfs split")
+    ap.add_argument("--make-split", action="store_true", help=f"(re)write {SPLIT_FILE}")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    if args.make_split:
+        split = make_split([s.name for s in random_urdfs_objects()], seed=args.seed)
+        SPLIT_FILE.write_text(json.dumps(split, indent=1) + "\n")
+        print(f"{SPLIT_FILE}: {len(split['train'])} train, {len(split['val'])} val")
+    else:
+        ap.print_help()
+
+
+if __name__ == "__main__":
+    main()

@@ -63,7 +63,7 @@ def parse_json(body: bytes, model: type[BaseModel]) -> BaseModel:
             raise ServiceError(400, f"malformed JSON: {items[0]['msg']}", items) from None
         first = items[0]
         where = ".".join(str(p) for p in first["loc"])
-        raise ServiceError(422, f"invalid body ({exc.error_count()} problems); first: {where}: {first['msg']}", items) from None
+        raise ServiceError(422, f"invalid body ({exc.error_count()} problem{'s' * (exc.error_count() > 1)}); first: {where}: {first['msg']}", items) from None
 
 
 def parse_raw(body: bytes) -> np.ndarray:

@@ -104,3 +104,23 @@ def live_server(tmp_path_factory) -> LiveServer:
     """One service process with the default settings for the whole test session."""
     with serve(tmp_path_factory.mktemp("live_server")) as server:
         yield server
+
+
+def box_scene(n: int = 2048, seed: int = 0) -> "np.ndarray":
+    """A deterministic test cloud: a 6×4×10 cm box standing on a 30×30 cm table (z up, metres).
+
+    float32, and every coordinate a multiple of 2⁻¹⁶, so shifting the cloud by a multiple of 2⁻⁴
+    is exact in float32 (translation tests then compare like with like).
+    """
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    n_table = n // 3
+    table = np.column_stack([rng.uniform(-0.15, 0.15, (n_table, 2)), np.zeros(n_table)])
+    half = np.array([0.03, 0.02, 0.05])
+    faces = rng.integers(0, 6, n - n_table)
+    box = rng.uniform(-1, 1, (n - n_table, 3))
+    box[np.arange(len(box)), faces % 3] = np.where(faces < 3, -1.0, 1.0)
+    box = box * half + np.array([0.0, 0.0, half[2]])
+    cloud = np.concatenate([table, box])
+    return (np.round(cloud * 2**16) / 2**16).astype(np.float32)

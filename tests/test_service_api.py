@@ -1,0 +1,223 @@
+"""The service's contract over real HTTP: forms, frames, options, batch, metadata, metrics, ids."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import REPO, box_scene
+
+from model.geometry import Grasps, quaternion_to_matrix
+from model.gripper import DEFAULT_GRIPPER, gripper_collides
+
+CLOUD = box_scene(2048, seed=0)
+
+
+def detect(http, cloud=CLOUD, **options):
+    r = http.post("/detect", json={"points": cloud.tolist(), **options})
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def as_grasps(result) -> Grasps:
+    g = result["grasps"]
+    return Grasps(
+        np.array([x["position"] for x in g]).reshape(-1, 3), np.array([x["rotation"] for x in g]).reshape(-1, 3, 3),
+        np.array([x["width"] for x in g]), np.array([x["score"] for x in g]),
+    )
+
+
+@pytest.fixture(scope="module")
+def http(live_server):
+    with live_server.client() as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def reference(http):
+    return detect(http, top_k=10)
+
+
+def test_health_and_readiness(http, live_server):
+    assert http.get("/v2/health/live").json() == {"live": True}
+    assert http.get("/v2/health/ready").json() == {"ready": True}
+    log = live_server.log()
+    assert "loaded checkpoint" in log and "warm-up done" in log
+
+
+def test_response_carries_consistent_grasp_frames(reference):
+    assert reference["points_received"] == reference["points_in_workspace"] == reference["points_used"] == len(CLOUD)
+    assert reference["model"] and re.fullmatch(r"[0-9a-f]{64}", reference["checkpoint_hash"])
+    assert set(reference["timings"]) == {"parse_s", "queue_s", "preprocess_s", "network_s", "decode_nms_s", "collision_s", "total_s"}
+    assert reference["timings"]["network_s"] > 0
+    grasps = reference["grasps"]
+    assert 0 < len(grasps) <= 10
+    scores = [g["score"] for g in grasps]
+    assert scores == sorted(scores, reverse=True)
+    for g in grasps:
+        R = np.array(g["rotation"])
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+        assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-6)
+        np.testing.assert_allclose(R[:, 0], g["approach"], atol=1e-9)  # x = approach
+        np.testing.assert_allclose(R[:, 1], g["closing"], atol=1e-9)  # y = closing
+        q = np.array(g["quaternion"])
+        assert q[3] >= 0 and np.linalg.norm(q) == pytest.approx(1.0)
+        np.testing.assert_allclose(quaternion_to_matrix(q), R, atol=1e-6)
+        assert 0 < g["width"] <= DEFAULT_GRIPPER.max_opening + 1e-9
+
+
+def test_binary_forms_give_the_same_grasps_as_json(http, reference):
+    raw = http.post("/detect", params={"top_k": 10}, content=CLOUD.astype("<f4").tobytes(), headers={"content-type": "application/octet-stream"})
+    buf = io.BytesIO()
+    np.save(buf, CLOUD)
+    npy = http.post("/detect", params={"top_k": 10}, content=buf.getvalue(), headers={"content-type": "application/x-npy"})
+    for r in (raw, npy):
+        assert r.status_code == 200, r.text
+        assert r.json()["grasps"] == reference["grasps"]
+
+
+def test_grasps_come_back_in_the_frame_of_the_posted_points(http, reference):
+    shift = np.array([0.5, -0.25, 1.0], dtype=np.float32)  # exact in float32 for this cloud
+    moved = as_grasps(detect(http, CLOUD + shift, top_k=10))
+    ref = as_grasps(reference)
+    np.testing.assert_allclose(moved.position, ref.position + shift, atol=1e-6)
+    np.testing.assert_allclose(moved.rotation, ref.rotation, atol=1e-6)
+
+
+def test_up_vector_rotates_the_cloud_for_the_network_and_the_grasps_back(http, reference):
+    from model.detector import rotation_to_z
+
+    up = np.array([1.0, 0.0, 0.0])
+    Q = rotation_to_z(up).T  # takes the gravity-aligned frame to one where `up` is +x; a signed permutation
+    assert np.all(np.isin(Q, (-1.0, 0.0, 1.0)))
+    posted = (CLOUD @ Q.T).astype(np.float32)
+    turned = as_grasps(detect(http, posted, top_k=10, up=up.tolist()))
+    ref = as_grasps(reference)
+    np.testing.assert_allclose(turned.position, ref.position @ Q.T, atol=1e-6)
+    np.testing.assert_allclose(turned.rotation, np.einsum("ij,njk->nik", Q, ref.rotation), atol=1e-6)
+
+
+def test_top_k_bounds_the_number_of_grasps(http):
+    assert len(detect(http, top_k=1)["grasps"]) == 1
+    assert len(detect(http, top_k=3)["grasps"]) <= 3
+
+
+def test_workspace_crop(http):
+    lo, hi = [-0.1, -0.1, 0.005], [0.1, 0.1, 0.2]  # cuts the table away, keeps the box
+    result = detect(http, workspace_min=lo, workspace_max=hi)
+    inside = np.all((CLOUD >= np.float32(lo)) & (CLOUD <= np.float32(hi)), axis=1).sum()
+    assert result["points_received"] == len(CLOUD)
+    assert result["points_in_workspace"] == result["points_used"] == inside < len(CLOUD)
+    empty = detect(http, workspace_min=[5, 5, 5], workspace_max=[6, 6, 6])
+    assert empty["points_in_workspace"] == empty["points_used"] == 0 and empty["grasps"] == []
+
+
+def test_collision_check_drops_exactly_the_colliding_grasps(http):
+    top_k = 5
+    checked = as_grasps(detect(http, top_k=top_k, collision_check=True))
+    # The service asks the detector for 4 × top_k candidates and keeps the first non-colliding ones.
+    candidates = as_grasps(detect(http, top_k=4 * top_k))
+    collides = gripper_collides(CLOUD, candidates, DEFAULT_GRIPPER)
+    assert collides.any(), "the scene should make some candidates hit the table or the box"
+    expected = candidates[np.flatnonzero(~collides)[:top_k]]
+    np.testing.assert_allclose(checked.position, expected.position, atol=1e-9)
+    assert not gripper_collides(CLOUD, checked, DEFAULT_GRIPPER).any()
+
+
+def test_max_opening_limits_widths(http):
+    result = detect(http, top_k=10, max_opening=0.06)
+    assert all(g["width"] <= 0.06 for g in result["grasps"])
+
+
+def test_batch_matches_single_requests(http, reference):
+    other = box_scene(1500, seed=1)
+    r = http.post("/detect/batch", json={"clouds": [CLOUD.tolist(), other.tolist()], "top_k": 10})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert len(body["results"]) == 2 and body["checkpoint_hash"] == reference["checkpoint_hash"]
+    for result, single in zip(body["results"], (reference, detect(http, other, top_k=10))):
+        assert result["points_used"] == single["points_used"]
+        a, b = as_grasps(result), as_grasps(single)
+        assert len(a) == len(b)
+        np.testing.assert_allclose(a.position, b.position, atol=1e-5)
+        np.testing.assert_allclose(a.score, b.score, atol=1e-5)
+
+
+def test_model_metadata(http, reference):
+    meta = http.get("/v2/models/gdn").json()
+    checkpoint = Path(os.environ.get("GDN_CHECKPOINT") or REPO / "model" / "checkpoints" / "default")
+    weights_sha = hashlib.sha256((checkpoint / "model.safetensors").read_bytes()).hexdigest()
+    config = json.loads((checkpoint / "config.json").read_text())
+    assert meta["name"] == "gdn" and meta["checkpoint_hash"] == weights_sha == reference["checkpoint_hash"]
+    assert meta["gripper"] == config["gripper"]
+    ny, nz = config["network"]["grid"]
+    assert (meta["grid"]["ny"], meta["grid"]["nz"], meta["grid"]["cells"]) == (ny, nz, ny * nz)
+    assert meta["config"]["num_points"] == config["network"]["num_points"]
+    assert meta["min_points"] == config["network"]["subsample"][-1]
+    assert isinstance(meta["model_card"], dict) and meta["model_card"].get("name")
+    assert meta["inputs"] == [{"name": "points", "datatype": "FP32", "shape": [-1, 3]}]
+
+
+def _metric(text: str, name: str, **labels) -> float:
+    """Sum of the samples of `name` whose labels include `labels`."""
+    total, found = 0.0, False
+    for line in text.splitlines():
+        m = re.fullmatch(rf"{name}(?:\{{(.*)\}})? (\S+)", line)
+        if m and all(f'{k}="{v}"' in (m.group(1) or "") for k, v in labels.items()):
+            total, found = total + float(m.group(2)), True
+    assert found, f"no sample {name} {labels}"
+    return total
+
+
+def test_metrics_count_requests_by_status_and_time_the_network(http):
+    before = http.get("/metrics").text
+    ok_before = _metric(before, "gdn_http_requests_total", route="/detect", status="200") if 'status="200"' in before else 0.0
+    detect(http, top_k=1)
+    assert http.post("/detect", content=b"{", headers={"content-type": "application/json"}).status_code == 400
+    after = http.get("/metrics")
+    assert after.headers["content-type"].startswith("text/plain")
+    text = after.text
+    assert _metric(text, "gdn_http_requests_total", route="/detect", status="200") == ok_before + 1
+    assert _metric(text, "gdn_http_requests_total", route="/detect", status="400") >= 1
+    assert _metric(text, "gdn_http_request_duration_seconds_count", route="/detect") >= 2
+    assert _metric(text, "gdn_inference_stage_seconds_count", stage="network") >= 1
+    assert _metric(text, "gdn_inference_stage_seconds_sum", stage="network") > 0
+    assert _metric(text, "gdn_http_requests_in_flight") >= 1  # this very request
+    assert _metric(text, "gdn_inferences_admitted") == 0
+
+
+def test_request_id_is_echoed_or_made_and_logged(http, live_server):
+    r = http.get("/v2/models/gdn", headers={"X-Request-ID": "robot-7:cycle-42"})
+    assert r.headers["x-request-id"] == "robot-7:cycle-42"
+    made = http.get("/v2/models/gdn").headers["x-request-id"]
+    assert re.fullmatch(r"[0-9a-f]{32}", made)
+    unsafe = http.get("/v2/models/gdn", headers={"X-Request-ID": "x" * 500}).headers["x-request-id"]
+    assert re.fullmatch(r"[0-9a-f]{32}", unsafe)
+    bad = http.post("/detect", content=b"{", headers={"content-type": "application/json", "X-Request-ID": "bad-body-1"})
+    assert bad.headers["x-request-id"] == bad.json()["request_id"] == "bad-body-1"
+    assert re.search(r"\[robot-7:cycle-42\] GET /v2/models/gdn 200", live_server.log())
+    assert re.search(r"\[bad-body-1\] POST /detect 400", live_server.log())
+
+
+def test_openapi_json_is_in_sync_and_states_the_frame(http):
+    served = http.get("/openapi.json").json()
+    on_disk = json.loads((REPO / "openapi.json").read_text())
+    assert served == on_disk, "openapi.json is out of sync with the app: run `python -m service.openapi`"
+    assert "x axis = approach" in served["info"]["description"]
+    schemas = served["components"]["schemas"]
+    assert "frame of the points" in schemas["Grasp"]["properties"]["position"]["description"]
+    assert "approach (x), closing (y)" in schemas["Grasp"]["properties"]["rotation"]["description"]
+    body = served["paths"]["/detect"]["post"]["requestBody"]["content"]
+    assert set(body) == {"application/json", "application/octet-stream", "application/x-npy"}
+    points = schemas["DetectRequest"]["properties"]["points"]
+    assert points["minItems"] == served_min_points(http) and points["maxItems"] == 200_000
+
+
+def served_min_points(http) -> int:
+    return http.get("/v2/models/gdn").json()["min_points"]

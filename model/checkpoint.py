@@ -137,6 +137,15 @@ def render_card(card: dict) -> str:
         f"wall time: {card.get('wall_time_s', 0):.0f} s, threads: {card.get('threads')}, world size: {card.get('world_size', 1)}",
         f"- weights sha256: `{card.get('weights_sha256', '')}`",
         "",
+    ]
+    sessions = card.get("sessions", [])
+    if len(sessions) > 1:
+        out += [f"Trained in {len(sessions)} resumed sessions:", ""]
+        out += [f"- steps {s.get('start_step')}-{s.get('end_step', '?')}: `{s.get('command')}` on {s.get('dataset', {}).get('objects')} train objects "
+                f"(manifest `{str(s.get('dataset', {}).get('manifest_sha256', ''))[:12]}`, complete: {s.get('dataset', {}).get('complete')})"
+                for s in sessions]
+        out.append("")
+    out += [
         "## Network",
         "",
         "```json",

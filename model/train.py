@@ -57,9 +57,11 @@ def parse_args(argv=None):
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--views", type=int, default=5, help="views fused per training cloud")
+    p.add_argument("--val-data", default=None, help="validation objects from this dataset folder (default: --data)")
     p.add_argument("--val-views", type=int, default=5)
     p.add_argument("--val-max", type=int, default=0, help="validate on at most this many objects (0: all)")
-    p.add_argument("--max-minutes", type=float, default=0.0, help="wall-clock budget; the LR schedule follows it (0: none)")
+    p.add_argument("--max-minutes", type=float, default=0.0, help="wall-clock budget over all sessions; the LR schedule follows it (0: none)")
+    p.add_argument("--session-minutes", type=float, default=0.0, help="stop this run after so long (resumable; 0: no limit)")
     p.add_argument("--w-rotation", type=float, default=1.0)
     p.add_argument("--w-translation", type=float, default=1.0)
     p.add_argument("--seed", type=int, default=0)
@@ -98,7 +100,7 @@ def main(argv=None) -> int:
         overrides["cos_roll"] = False
     config = named_config(args.config, **overrides)
     train_set = GraspDataset(args.data, "train")
-    val_set = GraspDataset(args.data, "val") if rank == 0 else None
+    val_set = GraspDataset(args.val_data or args.data, "val") if rank == 0 else None
     weights = LossWeights(rotation=args.w_rotation, translation=args.w_translation)
     gripper = DEFAULT_GRIPPER
 
@@ -125,6 +127,8 @@ def main(argv=None) -> int:
     if world > 1:
         command = f"torchrun --nproc_per_node {world} -m model.train " + shlex.join(sys.argv[1:] if argv is None else argv)
     autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if args.bf16 else nullcontext
+    # Each invocation is a session; the card lists them all (a run may be resumed on a grown dataset).
+    counters.setdefault("sessions", []).append({"command": command, "dataset": train_set.summary(), "start_step": counters["step"]})
     budget_s = args.max_minutes * 60.0
     session_start, wall_before = time.time(), counters["wall_time_s"]
     if rank == 0:
@@ -145,7 +149,7 @@ def main(argv=None) -> int:
             "input": "gravity-aligned (z up), centred on the mean of the resampled cloud; the Detector does both",
             "steps": counters["step"], "epochs": counters["epoch"], "samples_seen": counters["samples"],
             "wall_time_s": counters["wall_time_s"], "threads": args.threads, "world_size": world, "bf16": args.bf16,
-            "val": val, "best_val": best,
+            "val": val, "best_val": best, "sessions": counters["sessions"],
         }
 
     stop = False
@@ -176,7 +180,8 @@ def main(argv=None) -> int:
                 sums[k] += losses[k].item()
             sums["positives"] += float(pos.sum()) / args.batch_size
             bar.set_postfix(loss=f"{sums['total'] / n_steps:.3f}")
-            over = torch.tensor([float(budget_s > 0 and wall_before + time.time() - session_start > budget_s)])
+            now = time.time() - session_start
+            over = torch.tensor([float((budget_s > 0 and wall_before + now > budget_s) or (args.session_minutes > 0 and now > 60 * args.session_minutes))])
             if distributed:  # every process must stop at the same step
                 dist.all_reduce(over)
             if over.item() > 0:
@@ -196,6 +201,7 @@ def main(argv=None) -> int:
             with open(out / "metrics.jsonl", "a") as f:
                 f.write(json.dumps(record) + "\n")
             print(json.dumps(record), file=sys.stderr)
+            counters["sessions"][-1]["end_step"] = counters["step"]
             best = json.loads((best_dir / "model_card.json").read_text())["val"] if (best_dir / "model_card.json").is_file() else None
             if val["ap_h"] > counters["best_ap_h"]:
                 counters["best_ap_h"] = val["ap_h"]

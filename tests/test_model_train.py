@@ -1,6 +1,7 @@
 """Training: the loss goes down, the CLI writes metrics and checkpoints and resumes, DDP runs.
 
-The dataset is the synthetic box dataset of model.synthetic, written in the contract format."""
+Datasets: the committed tiny test dataset (tests/data/tiny_dataset, built by the evaluator) and
+the synthetic box dataset of model.synthetic, written in the contract format."""
 
 import json
 import os
@@ -27,11 +28,15 @@ def dataset_dir(tmp_path_factory):
     return write_box_dataset(tmp_path_factory.mktemp("boxes"), n_objects=10, n_views=6, points_per_view=150, seed=0)
 
 
-def test_a_few_steps_lower_the_loss(dataset_dir):
+TINY_DATASET = Path(__file__).parent / "data" / "tiny_dataset"
+
+
+@pytest.mark.parametrize("which", ["tiny_dataset", "boxes"])
+def test_a_few_steps_lower_the_loss(which, dataset_dir):
     torch.manual_seed(0)
     torch.set_num_threads(1)
     config = named_config("tiny")
-    ds = GraspDataset(dataset_dir, "train")
+    ds = GraspDataset(TINY_DATASET if which == "tiny_dataset" else dataset_dir, "train")
     pts, tgt, pos = training_batch(ds, range(8), seed=0, epoch=0, config=config, n_views=5)
     assert pos.sum() > 0
     model = GDN(config)

@@ -8,8 +8,9 @@ view subset of an (object, cloud) is the same in every setting of the same view 
 points sweep compares the same views.
 
 The clouds come from a dataset folder (docs/contracts.md: world frame, table at z = 0, so
-`up` is +z). Default: the validation objects of --dataset; with --objects DIR every object of the
-folder, its dataset built (labelled and rendered) by the world's builder and cached in OUT.
+`up` is +z): the validation objects of --dataset when given; otherwise the world's builder labels
+and renders the chosen objects (the validation split, or every object of --objects DIR, at most
+--max-objects) into OUT/dataset, resumably.
 A cloud with fewer points than the model's minimum gets AP 0, as in the model's own validation.
 """
 
@@ -39,19 +40,24 @@ def settings(views: list[int], points: list[int], ref_views: int, ref_points: in
 
 
 def dataset_dir(args) -> Path:
+    """--dataset as given, or the chosen objects' dataset built by the world's builder in OUT/dataset.
+
+    The build uses seed 0 and the builder's defaults, as the training dataset does, so the
+    validation objects get the same ground truth (and reuse the world's label cache)."""
     if args.dataset is not None:
         return Path(args.dataset)
-    if args.objects is not None:
-        return build_dataset(args)
-    raise ValueError("ap needs --dataset DIR (a dataset folder, docs/contracts.md) or --objects DIR to build one")
-
-
-def build_dataset(args) -> Path:
-    """Label and render the --objects folder with the world's dataset builder, cached in OUT."""
-    from .world import dataset as world_dataset  # the world's builder: labels + 20 views per object
+    from .world import build_dataset
 
     out = Path(args.out) / "dataset"
-    world_dataset.build(objects_dir=args.objects, out=out, split="all", scale=args.scale, workers=args.workers)
+    argv = ["--out", str(out), "--workers", str(args.workers), "--seed", "0"]
+    if args.objects is None:
+        argv += ["--split", "val"]
+    else:
+        argv += ["--split", "all", "--objects", str(args.objects)] + (["--scale", str(args.scale)] if args.scale else [])
+    if args.max_objects:
+        argv += ["--limit", str(args.max_objects)]
+    if not (out / "manifest.json").exists() or not json.loads((out / "manifest.json").read_text()).get("complete"):
+        build_dataset.build(build_dataset.parse_args(argv))
     return out
 
 
@@ -63,7 +69,7 @@ def _manifest_objects(root: Path, split: str | None) -> list[dict]:
 
 def params(args) -> dict:
     root = dataset_dir(args)
-    split = None if args.objects is not None else "val"
+    split = None if args.objects is not None else "val"  # a built --objects folder uses all its objects
     names = [o["name"] for o in _manifest_objects(root, split)][: args.max_objects or None]
     return {"dataset": str(root), "split": split, "objects": names, "settings": settings(args.views, args.points, args.ref_views, args.ref_points),
             "ref": [args.ref_views, args.ref_points], "clouds": args.clouds, "top_k": args.top_k}

@@ -1,0 +1,141 @@
+"""One grasp attempt in a PyBullet scene, shared by the single-object and clutter tasks.
+
+    render one depth view -> POST /detect -> drop infeasible grasps -> execute the best one
+
+The camera sees the objects and the table. The service gets the whole scene cloud with a
+workspace crop above the table top, so the network sees the objects only while its collision
+check (collision_check=true: the gripper body, opened to the maximum, against every posted point)
+also tests the hand against the visible table and the other objects. Client side, with the same
+collision test (model.gripper), grasps are dropped whose approach points upwards (the hand would
+come from below the table) or whose straight approach from the pre-grasp pose hits the cloud.
+The sim gripper of the world executes the first feasible grasp in the service's ranking.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pybullet as p
+
+from model.geometry import Grasps
+from model.gripper import closing_region_mask, gripper_collides
+
+from .world import camera
+from .world.sim_gripper import SimGripper
+
+TABLE_MARGIN = 0.10  # m: table points kept around the objects' footprint (where a hand can hit it)
+TABLE_POINTS = 3000  # at most this many table points posted (~4 mm apart over the footprint)
+MAX_APPROACH_UP = 0.0  # approach · z above this means the hand comes from below the table
+
+
+def render_scene_cloud(client: int, camera_pose: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(object points, their body ids, table points) of one view, world frame.
+
+    Object points are cropped as the dataset's are (camera.crop: workspace, table removed); table
+    points are kept around the objects' footprint, where a hand could hit the table."""
+    depth, seg = camera.render_depth(client, camera_pose, segmentation=True)
+    pts = camera.depth_to_points(depth, camera_pose)
+    ids = seg[np.isfinite(depth)]  # depth_to_points keeps the finite pixels in this order
+    lo, hi = camera.WORKSPACE
+    keep = np.all((pts >= lo) & (pts <= hi), axis=1) & (pts[:, 2] > camera.TABLE_CLEARANCE)
+    objects, body_ids = pts[keep], ids[keep]
+    if len(objects):
+        lo_xy, hi_xy = objects[:, :2].min(0) - TABLE_MARGIN, objects[:, :2].max(0) + TABLE_MARGIN
+    else:
+        lo_xy, hi_xy = lo[:2], hi[:2]
+    near = np.all((pts[:, :2] >= lo_xy) & (pts[:, :2] <= hi_xy), axis=1) & (np.abs(pts[:, 2]) <= camera.TABLE_CLEARANCE)
+    table = camera.subsample(pts[near], TABLE_POINTS, seed)
+    return objects.astype(np.float32), body_ids, table.astype(np.float32)
+
+
+def grasp_dict(grasps: Grasps, i: int) -> dict:
+    return {"rank": int(i), "position": grasps.position[i], "rotation": grasps.rotation[i], "quaternion": grasps.quaternion()[i],
+            "width": float(grasps.width[i]), "score": float(grasps.score[i])}
+
+
+def approach_clear(cloud: np.ndarray, grasps: Grasps, backoff: float, steps: int = 4) -> np.ndarray:
+    """(M,) bool: the open hand is free of the cloud at `steps` poses along the straight approach
+    from the pre-grasp pose (`backoff` behind) to the grasp, which the sim gripper will travel."""
+    clear = np.ones(len(grasps), dtype=bool)
+    for s in np.linspace(backoff, 0.0, steps, endpoint=False):
+        back = Grasps(grasps.position - s * grasps.approach, grasps.rotation, grasps.width, grasps.score)
+        clear &= ~gripper_collides(cloud, back)
+    return clear
+
+
+def grasped_body(points: np.ndarray, body_ids: np.ndarray, grasps: Grasps) -> int:
+    """The body a grasp is meant for: most of the cloud points in its closing region (else the nearest)."""
+    inside = closing_region_mask(points, grasps)[0]
+    if inside.any():
+        values, counts = np.unique(body_ids[inside], return_counts=True)
+        return int(values[np.argmax(counts)])
+    return int(body_ids[np.argmin(np.linalg.norm(points - grasps.position[0], axis=1))])
+
+
+def attempt(client, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int, top_k: int, min_points: int, picture=None) -> dict:
+    """One attempt in scene `sc`; returns a record part: outcome success/failure, reason, the grasp
+    sent (the service's best) and executed (the best feasible), the target body, timings
+    (detect_s is a list so that clutter's attempts concatenate). `picture`: a PNG path to draw to."""
+    t0 = time.perf_counter()
+    objects, body_ids, table = render_scene_cloud(sc.client, camera_pose, seed)
+    timings = {"render_s": time.perf_counter() - t0, "detect_s": []}
+    out = {"points_sent": len(objects), "table_points": len(table), "timings": timings}
+    if len(objects) < min_points:
+        return {**out, "outcome": "failure", "reason": "too_few_points"}
+    lo, hi = camera.WORKSPACE
+    cloud = np.concatenate([objects, table])
+    det = client.detect(
+        cloud, top_k=top_k, collision_check=True,
+        workspace_min=[lo[0], lo[1], camera.TABLE_CLEARANCE], workspace_max=hi,
+    )
+    timings["detect_s"].append(det.latency_s)
+    g = det.grasps
+    out["n_grasps"] = len(g)
+    if len(g) == 0:
+        return {**out, "outcome": "failure", "reason": "no_grasp_detected"}
+    out["grasp_sent"] = grasp_dict(g, 0)
+    feasible = np.flatnonzero((g.approach[:, 2] <= MAX_APPROACH_UP) & approach_clear(cloud, g, hand.params.backoff))
+    out["n_feasible"] = len(feasible)
+    if len(feasible) == 0:
+        return {**out, "outcome": "failure", "reason": "no_feasible_grasp"}
+    i = int(feasible[0])
+    out["grasp_executed"] = grasp_dict(g, i)
+    target = grasped_body(objects, body_ids, g[i])
+    out["target_body"] = target
+    rgb = snapshot(sc.client, hand, out["grasp_executed"]) if picture is not None else None
+    t0 = time.perf_counter()
+    result = hand.execute(g.position[i], g.rotation[i], target)
+    timings["execute_s"] = time.perf_counter() - t0
+    if rgb is not None:
+        save_png(picture, rgb, f"{picture.stem}: {result.reason} (rank {i}, score {g.score[i]:.2f}, width {1000 * g.width[i]:.0f} mm)")
+    return {**out, "outcome": "success" if result.success else "failure", "reason": result.reason, "lift_height": result.lift_height}
+
+
+def snapshot(client: int, hand: SimGripper, grasp: dict, size=(320, 240)) -> np.ndarray:
+    """An RGB picture for the report: the scene with the open hand placed at the grasp to execute.
+
+    (A picture for people, not a sensor: PyBullet's own look-at camera; no cloud is made of it.)
+    """
+    p.resetBasePositionAndOrientation(hand.body, list(grasp["position"]), list(grasp["quaternion"]), physicsClientId=client)
+    target = np.asarray(grasp["position"], dtype=np.float64)
+    view = p.computeViewMatrix(list(target + [0.3, -0.3, 0.3]), list(target), [0, 0, 1])
+    proj = p.computeProjectionMatrixFOV(45, size[0] / size[1], 0.05, 3.0)
+    _, _, rgb, _, _ = p.getCameraImage(size[0], size[1], view, proj, renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
+    hand.park()
+    return np.asarray(rgb, dtype=np.uint8).reshape(size[1], size[0], 4)[:, :, :3]
+
+
+def save_png(path, rgb: np.ndarray, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4, 3.2))
+    ax.imshow(rgb)
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90, bbox_inches="tight")
+    plt.close(fig)

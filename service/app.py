@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import time
 from contextlib import asynccontextmanager
 from importlib.metadata import version
@@ -30,6 +31,11 @@ from .schemas import (
     ModelMetadata, Readiness,
 )
 from .settings import Settings
+
+# Idle OpenMP workers sleep instead of spinning: on a shared or oversubscribed CPU a spinning
+# worker holds the core the next inference needs (4-5x slower detections measured on a busy
+# 2-core machine). torch is imported later, in ServiceState.load. OMP_WAIT_POLICY=ACTIVE overrides.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 log = logging.getLogger("service")
 MODEL_NAME = "gdn"

@@ -15,15 +15,13 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from pathlib import Path
 
 import numpy as np
 
 from model.metrics import Rate
 
 from . import object_sets
-from .client import GraspClient
-from .grasping import attempt
+from .grasping import attempt, worker_context
 from .runner import trial_seed
 from .world import camera, scene
 from .world.sim_gripper import SimGripper
@@ -50,11 +48,7 @@ def specs(args) -> list[dict]:
     return out
 
 
-def setup(config: dict) -> dict:
-    client = GraspClient(config["url"])
-    info = client.model_info()
-    return {"client": client, "models": object_sets.ModelCache(object_sets.specs_from_dicts(config["objects"])), "top_k": config["top_k"],
-            "min_points": int(info.get("min_points", 1)), "images": Path(config["out"]) / "images"}
+setup = worker_context
 
 
 def _in_workspace(sc, body: int) -> bool:
@@ -122,6 +116,9 @@ def summarize(records: list[dict]) -> dict:
     for r in records:
         if r["outcome"] != "success":
             reasons[f"{r['outcome']}: {r.get('reason', '?').splitlines()[0][:120]}"] += 1
+    attempt_reasons = defaultdict(int)
+    for a in attempts:
+        attempt_reasons[a["reason"]] += 1
     n_objects = sum(r["n_objects"] for r in judged)
     return {
         "completion": Rate(sum(r["outcome"] == "success" for r in judged), len(judged)).to_dict(),
@@ -130,5 +127,6 @@ def summarize(records: list[dict]) -> dict:
         "fell_out": sum(len(r["fell_out"]) for r in judged),
         "errors": sum(r["outcome"] == "error" for r in records),
         "reasons": dict(reasons),
+        "attempt_reasons": dict(attempt_reasons),
         "scenes": [{"key": r["key"], "n_objects": r["n_objects"], "removed": r["removed"], "attempts": len(r["attempts"]), "outcome": r["outcome"]} for r in judged],
     }

@@ -14,6 +14,7 @@ The sim gripper of the world executes the first feasible grasp in the service's 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 import pybullet as p
@@ -27,6 +28,17 @@ from .world.sim_gripper import SimGripper
 TABLE_MARGIN = 0.10  # m: table points kept around the objects' footprint (where a hand can hit it)
 TABLE_POINTS = 3000  # at most this many table points posted (~4 mm apart over the footprint)
 MAX_APPROACH_UP = 0.0  # approach · z above this means the hand comes from below the table
+
+
+def worker_context(config: dict) -> dict:
+    """A sim task's per-worker state (the `setup` of single and clutter): HTTP client, object models."""
+    from . import object_sets
+    from .client import GraspClient
+
+    client = GraspClient(config["url"])
+    info = client.model_info()
+    return {"client": client, "models": object_sets.ModelCache(object_sets.specs_from_dicts(config["objects"])), "top_k": config["top_k"],
+            "min_points": int(info.get("min_points", 1)), "images": Path(config["out"]) / "images"}
 
 
 def render_scene_cloud(client: int, camera_pose: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

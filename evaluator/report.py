@@ -172,18 +172,16 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
         if c.get("scenes"):
             doc.table(["scene", "objects", "removed", "attempts", "outcome"], [[r["key"], r["n_objects"], r["removed"], r["attempts"], r["outcome"]] for r in c["scenes"]])
         _reasons_table(doc, c["reasons"])
+        doc.table(["attempt outcome", "count"], [[k, v] for k, v in sorted(c["attempt_reasons"].items(), key=lambda kv: -kv[1])])
 
     if "ap" in summary:
         a = summary["ap"]
         doc.heading("Grasp AP (the paper's metric)")
         doc.para(f"Reference setting ({a['reference']['views']} view(s), {a['reference']['points']} points): AP_H {_pct(a['overall']['ap_h'])}, AP_E {_pct(a['overall']['ap_e'])} over {a['overall']['clouds']} clouds; {a['errors']} error(s).")
-        if len(a["views"]) > 1:
-            doc.figure(plot_ap_sweep(a["views"], "views", "fused views"), "AP against the number of views (Table 3)")
-        if a["views"]:
-            doc.table(["views", "points", "AP_H", "AP_E", "clouds"], [[r["views"], r["points"], _pct(r["ap_h"]), _pct(r["ap_e"]), r["clouds"]] for r in a["views"]])
-        if len(a["points"]) > 1:
-            doc.figure(plot_ap_sweep(a["points"], "points", "points per cloud"), "AP against the number of points (Table 4)")
-            doc.table(["views", "points", "AP_H", "AP_E", "clouds"], [[r["views"], r["points"], _pct(r["ap_h"]), _pct(r["ap_e"]), r["clouds"]] for r in a["points"]])
+        for sweep, label, caption in (("views", "fused views", "Table 3: AP against the number of views"), ("points", "points per cloud", "Table 4: AP against the number of points")):
+            if len(a[sweep]) > 1:
+                doc.figure(plot_ap_sweep(a[sweep], sweep, label), caption)
+                doc.table(["views", "points", "AP_H", "AP_E", "clouds"], [[r["views"], r["points"], _pct(r["ap_h"]), _pct(r["ap_e"]), r["clouds"]] for r in a[sweep]])
         doc.table(["object", "AP_H", "AP_E"], [[k, _pct(v["ap_h"]), _pct(v["ap_e"])] for k, v in sorted(a["per_object"].items())])
         _reasons_table(doc, a["reasons"])
 

@@ -11,13 +11,11 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from pathlib import Path
 
 from model.metrics import Rate
 
 from . import object_sets
-from .client import GraspClient
-from .grasping import attempt
+from .grasping import attempt, worker_context
 from .runner import trial_seed
 from .world import camera, scene
 from .world.sim_gripper import SimGripper
@@ -36,11 +34,7 @@ def specs(args) -> list[dict]:
     return [{"key": f"single/{i:05d}", "index": i, "object": names[i % len(names)], "seed": trial_seed(args.seed, TASK, i)} for i in range(args.trials)]
 
 
-def setup(config: dict) -> dict:
-    client = GraspClient(config["url"])
-    info = client.model_info()
-    return {"client": client, "models": object_sets.ModelCache(object_sets.specs_from_dicts(config["objects"])), "top_k": config["top_k"],
-            "min_points": int(info.get("min_points", 1)), "images": Path(config["out"]) / "images"}
+setup = worker_context
 
 
 def run_trial(ctx: dict, spec: dict) -> dict:

@@ -72,7 +72,8 @@ class ServiceState:
         cloud = np.random.default_rng(0).uniform(-0.05, 0.05, (max(WARMUP_POINTS, self.limits.min_points), 3)).astype(np.float32)
         started = time.perf_counter()
         try:
-            await self.pool.run(detect_clouds, self.detector, [cloud], DetectOptions())
+            with self.pool.admission():
+                await self.pool.run(detect_clouds, self.detector, [cloud], DetectOptions())
         except Exception:
             self.broken = True
             log.exception("warm-up detection failed; the service stays not ready and reports not live")
@@ -200,10 +201,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         started = time.perf_counter()
         state.require_ready()
         kind = media_type(request, accepted)
-        body = await read_body(request, settings.max_body_bytes)
-        opts, clouds = await run_in_threadpool(parse, kind, body)
-        parsed = time.perf_counter()
-        outcome, queue_s = await state.pool.run(detect_clouds, state.detector, clouds, opts)
+        with state.pool.admission():
+            body = await read_body(request, settings.max_body_bytes)
+            opts, clouds = await run_in_threadpool(parse, kind, body)
+            parsed = time.perf_counter()
+            outcome, queue_s = await state.pool.run(detect_clouds, state.detector, clouds, opts)
         timings = {"parse_s": parsed - started, "queue_s": queue_s, **outcome.timings, "total_s": time.perf_counter() - started}
         observe(timings, len(clouds))
         d = state.detector

@@ -7,6 +7,7 @@ them into grasps, and ServiceError carries any refusal back to the HTTP layer.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import contextvars
 import logging
 import time
@@ -149,8 +150,10 @@ def detect_clouds(detector, clouds: list[np.ndarray], opts: DetectOptions) -> Ou
 class InferencePool:
     """Runs inferences in max_concurrent worker threads; admits at most queue_size more waiting.
 
-    The event loop never runs torch: it awaits the worker's future, so health checks and other
-    requests are answered meanwhile. The admission count lives on the loop thread alone.
+    A request is admitted before its body is read, so a full service refuses at once (503) and
+    never holds more than `capacity` bodies in memory. The event loop never runs torch: it awaits
+    the worker's future, so health checks and other requests are answered meanwhile. The
+    admission count lives on the loop thread alone, hence no lock.
     """
 
     def __init__(self, max_concurrent: int, queue_size: int, retry_after_s: int, on_change=None):
@@ -160,14 +163,22 @@ class InferencePool:
         self.admitted = 0
         self.on_change = on_change or (lambda admitted: None)
 
-    async def run(self, fn, *args):
-        """fn(*args) in a worker; returns (result, seconds waited for a worker)."""
+    @contextlib.contextmanager
+    def admission(self):
         if self.admitted >= self.capacity:
             raise ServiceError(
                 503, f"all {self.capacity} inference slots are taken; retry later", headers={"Retry-After": str(self.retry_after_s)}
             )
         self.admitted += 1
         self.on_change(self.admitted)
+        try:
+            yield
+        finally:
+            self.admitted -= 1
+            self.on_change(self.admitted)
+
+    async def run(self, fn, *args):
+        """fn(*args) in a worker (call within admission()); returns (result, seconds waited for a worker)."""
         submitted = time.perf_counter()
         ctx = contextvars.copy_context()  # the worker's log lines carry the request id
 
@@ -175,11 +186,7 @@ class InferencePool:
             started = time.perf_counter()
             return ctx.run(fn, *args), started - submitted
 
-        try:
-            return await asyncio.get_running_loop().run_in_executor(self.executor, timed)
-        finally:
-            self.admitted -= 1
-            self.on_change(self.admitted)
+        return await asyncio.get_running_loop().run_in_executor(self.executor, timed)
 
     def shutdown(self) -> None:
         self.executor.shutdown(wait=True)

@@ -71,11 +71,14 @@ class LiveServer:
 def start_server(log_dir: Path, **env: str) -> LiveServer:
     """Start `python -m service` with GDN_* overrides and wait until it is ready."""
     port = free_port()
+    # Only GDN_CHECKPOINT passes from the caller's environment: other GDN_* settings would make
+    # the server differ from the defaults that the tests (and openapi.json) assume.
+    inherited = {k: v for k, v in os.environ.items() if not k.startswith("GDN_") or k == "GDN_CHECKPOINT"}
     settings = {"GDN_HOST": "127.0.0.1", "GDN_PORT": str(port), "GDN_TORCH_THREADS": "1", **env}
     log_path = Path(log_dir) / f"server-{port}.log"
     with open(log_path, "wb") as log:
         process = subprocess.Popen(
-            [sys.executable, "-m", "service"], cwd=REPO, env={**os.environ, **settings}, stdout=log, stderr=subprocess.STDOUT
+            [sys.executable, "-m", "service"], cwd=REPO, env={**inherited, **settings}, stdout=log, stderr=subprocess.STDOUT
         )
     server = LiveServer(f"http://127.0.0.1:{port}", process, log_path)
     deadline = time.monotonic() + READY_TIMEOUT_S

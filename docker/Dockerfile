@@ -4,9 +4,10 @@
 #   docker build -f docker/Dockerfile --build-arg TORCH_SOURCE=wheels .   # torch from docker/wheels/
 #   (the evaluator's image: docker/Dockerfile.eval)
 #
-# Stages: base (python + env) -> build (venv with torch + the project) -> service. Only
-# /opt/venv is carried into the final image: the wheels, pip's caches and the sources stay in
-# the build stage.
+# Stages: base (python + env) -> deps (venv: torch + the dependencies, from pyproject.toml
+# only) and wheel (the project) -> service (the venv + the wheel installed). The torch wheels,
+# pip's caches and the sources stay in the build stages; code edits rebuild only the small
+# wheel and its layer, not the 1 GB of dependencies.
 
 ARG PYTHON_IMAGE=python:3.11-slim
 
@@ -19,7 +20,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     LANG=C.UTF-8
 
 
-FROM base AS build
+FROM base AS deps
 # Where torch comes from: a package index URL (default: PyTorch's CPU-only wheels; the default
 # PyPI torch is a multi-GB CUDA build), or the word `wheels` for the wheel files put in
 # docker/wheels/ (the test does this: `pip download torch==2.13.0 --no-deps -d docker/wheels`).
@@ -40,26 +41,42 @@ RUN set -eu; \
     t="$(python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/torch"; \
     rm -rf "$t/test" "$t/include"; \
     find "$t/bin" -type f ! -name torch_shm_manager -delete
+# The dependencies of `.[service]` from pyproject.toml alone (empty stand-ins for the packages),
+# so that this layer, too, is rebuilt only when pyproject.toml changes, not with every edit.
+COPY pyproject.toml README.md /src/
+RUN mkdir -p /src/model /src/service /src/evaluator \
+ && touch /src/model/__init__.py /src/service/__init__.py /src/evaluator/__init__.py \
+ && pip install --find-links /tmp/wheels "/src[service]" \
+ && pip uninstall -y gdn-grasp \
+ && rm -rf /src
 
+
+FROM base AS wheel
+# The project as a wheel; the shipped checkpoint is package data in it
+# (pyproject: [tool.setuptools.package-data] model = ["checkpoints/**/*"]).
 COPY pyproject.toml README.md /src/
 COPY model/ /src/model/
 COPY service/ /src/service/
 COPY evaluator/ /src/evaluator/
-# A regular (non-editable) install: the shipped checkpoint comes along as package data
-# (pyproject: [tool.setuptools.package-data] model = ["checkpoints/**/*"]).
-RUN pip install --find-links /tmp/wheels "/src[service]" \
- && cd / && python -c "import torch, service.app, model, pathlib; \
-print('torch', torch.__version__, 'cuda', torch.version.cuda); \
-d = pathlib.Path(model.__file__).parent / 'checkpoints' / 'default'; \
-assert d.is_dir() and any(d.iterdir()), f'no shipped checkpoint in {d}'; print('checkpoint', d)"
+RUN pip wheel --no-deps --wheel-dir /dist /src
 
 
 FROM base AS service
 # An unprivileged user that owns nothing but its home; the venv stays root's, read-only to it.
 RUN useradd --system --create-home --home-dir /home/gdn --uid 10001 --user-group \
         --shell /usr/sbin/nologin gdn
-COPY --from=build /opt/venv /opt/venv
+COPY --from=deps /opt/venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
+# `pip install .[service]`, as the project's wheel: --no-index proves the deps layer holds every
+# dependency pyproject.toml asks for. Then a check that it imports and carries the checkpoint.
+COPY --from=wheel /dist/ /tmp/dist/
+RUN whl="$(ls /tmp/dist/gdn_grasp-*.whl)" \
+ && pip install --no-index "${whl}[service]" \
+ && rm -rf /tmp/dist \
+ && cd / && python -c "import torch, service.app, model, pathlib; \
+print('torch', torch.__version__, 'cuda', torch.version.cuda); \
+d = pathlib.Path(model.__file__).parent / 'checkpoints' / 'default'; \
+assert (d / 'model.safetensors').is_file(), f'no shipped checkpoint in {d}'; print('checkpoint', d)"
 # Not the source folder: `python -m` puts the working directory on sys.path.
 WORKDIR /home/gdn
 # Settings are GDN_* environment variables (service/settings.py); these are the image's.

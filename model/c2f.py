@@ -28,10 +28,18 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .geometry import Grasps, matrix_to_euler
+from .geometry import Grasps, euler_to_matrix, matrix_to_euler, rotation_distance
 from .gripper import DEFAULT_GRIPPER, GripperSpec, closing_region_mask
 
 CHANNELS = 8
+
+
+def cell_centre_angles(i: np.ndarray, j: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
+    """(K,) cell indices -> (K, 3) Euler angles (r_x = 0, r_y, r_z) of the cell centres."""
+    ny, nz = grid
+    ry = -np.pi / 2 + (np.asarray(i) + 0.5) * (np.pi / ny)
+    rz = -np.pi + (np.asarray(j) + 0.5) * (2 * np.pi / nz)
+    return np.stack([np.zeros_like(ry), ry, rz], axis=-1)
 
 
 def translation_scale(gripper: GripperSpec) -> float:
@@ -71,7 +79,10 @@ def assign_targets(
 
     (p, i, j) is positive iff p lies in the closing region (at full opening) of a good ground-truth
     grasp whose nearest coarse orientation is (i, j); where several grasps claim one (p, i, j) the
-    one with the smallest residual (squared angular residual + squared normalised offset) wins.
+    one with the smallest residual wins: d(R, R_cell)² + |Δt|², with R_cell = the cell's coarse
+    orientation at roll 0 and d the paper's (symmetric) rotation distance. Counting the roll in the
+    residual matters: antipodal labels hold many rolls per approach, and an arbitrary pick among
+    them makes the roll target noise; the pick nearest roll 0 is a consistent function of the shape.
     `grasps` must hold the good grasps only, in the frame of `points`.
     """
     points = np.asarray(points, dtype=np.float64)
@@ -83,8 +94,10 @@ def assign_targets(
     gi, pi = np.nonzero(closing_region_mask(points, grasps, gripper))
     if len(gi) == 0:
         return target, positive
+    gi_all, gj_all, _ = encode(np.zeros((len(grasps), 3)), grasps, grid, gripper, cos_roll)
+    d_cell = rotation_distance(grasps.rotation, euler_to_matrix(cell_centre_angles(gi_all, gj_all, grid)), symmetric=True)
     ci, cj, vec = encode(points[pi], grasps[gi], grid, gripper, cos_roll)  # the K pairs in contact
-    residual = vec[:, 4] ** 2 + vec[:, 5] ** 2 + np.sum(vec[:, 1:4] ** 2, axis=1)
+    residual = d_cell[gi] ** 2 + np.sum(vec[:, 1:4] ** 2, axis=1)
     cell = (pi * ny + ci) * nz + cj
     order = np.lexsort((residual, cell))  # by cell, then by residual: the first of each cell wins
     first = order[np.r_[True, cell[order][1:] != cell[order][:-1]]]
@@ -108,14 +121,6 @@ def euler_to_matrix_torch(rx: torch.Tensor, ry: torch.Tensor, rz: torch.Tensor) 
         torch.stack([-sy, cy * sx, cy * cx], -1),
     ]
     return torch.stack(rows, -2)
-
-
-def cell_angles(grid: tuple[int, int], device=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(Ny, 1) and (1, Nz) angles of the cell centres (r_y, r_z)."""
-    ny, nz = grid
-    ry = -np.pi / 2 + (torch.arange(ny, dtype=torch.float32, device=device) + 0.5) * (np.pi / ny)
-    rz = -np.pi + (torch.arange(nz, dtype=torch.float32, device=device) + 0.5) * (2 * np.pi / nz)
-    return ry[:, None], rz[None, :]
 
 
 def decode_rotation(vec: torch.Tensor, i: torch.Tensor, j: torch.Tensor, grid: tuple[int, int], cos_roll: bool = True) -> torch.Tensor:

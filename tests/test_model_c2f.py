@@ -93,3 +93,14 @@ def test_no_c2f_grid_has_one_cell():
     v = torch.from_numpy(vec).float()
     R = decode_rotation(v, torch.from_numpy(i), torch.from_numpy(j), (1, 1)).double().numpy()
     assert np.max(rotation_distance(R, grasps.rotation, symmetric=True)) < 1e-3
+
+
+def test_target_assignment_prefers_the_roll_nearest_the_cell_orientation():
+    # Same approach and centre, two rolls: the grasp nearer roll 0 (the cell's coarse orientation)
+    # is the target, whichever order the labels come in.
+    ry = -np.pi / 2 + 12.5 * np.pi / 24
+    for rolls in ([1.0, 0.1], [0.1, 1.0]):
+        grasps = Grasps.from_euler(np.zeros((2, 3)), [[r, ry, 0.0] for r in rolls], 0.05, 1.0)
+        target, positive = assign_targets(np.zeros((1, 3)), grasps, GRID)
+        assert positive.sum() == 1
+        np.testing.assert_allclose(target[0, 12, 12, 6:8], [np.cos(0.2), np.sin(0.2)], atol=1e-6)

@@ -114,7 +114,11 @@ def finish(store: ResultsStore, service: dict, seed) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for flag in ("workers", "trials", "scenes", "scene_objects", "clouds", "top_k", "max_objects"):
+        if getattr(args, flag, None) is not None and getattr(args, flag) < 1:
+            parser.error(f"--{flag.replace('_', '-')} must be at least 1")
     store = ResultsStore(args.out)
     if args.command == "report":
         old = store.load_json("summary.json", {})

@@ -131,3 +131,33 @@ def test_same_seed_same_trials_whatever_the_workers(live_server, object_dirs, tm
         runs.append([{k: v for k, v in r.items() if k != "timings"} for r in records(out, "single")])
     assert runs[0] == runs[1]
     assert len({r["seed"] for r in runs[0]}) == 3
+
+
+@pytest.mark.slow
+def test_client_rides_out_503_with_retry_after(tmp_path):
+    """A service with one inference slot and no queue answers 503 + Retry-After to concurrent
+    requests; the client's backoff gets every request through, and without retries it says why."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+
+    from conftest import serve
+    from evaluator.client import GraspClient, ServiceError
+
+    with np.load(TINY_DATASET / "objects" / "002.npz") as z:
+        cloud = z["view_points"][:2048]
+    with serve(tmp_path, GDN_MAX_CONCURRENT="1", GDN_QUEUE_SIZE="0") as server:
+        with GraspClient(server.url, retries=8, backoff=0.2) as client, ThreadPoolExecutor(4) as pool:
+            results = list(pool.map(lambda _: client.detect(cloud, top_k=5), range(4)))
+        assert all(len(r.grasps) > 0 for r in results)
+        with GraspClient(server.url, retries=0) as client, ThreadPoolExecutor(4) as pool:
+            outcomes = list(pool.map(lambda _: _try(client.detect, cloud), range(4)))
+        refused = [o for o in outcomes if isinstance(o, ServiceError)]
+        assert refused and all("503" in str(o) for o in refused)
+
+
+def _try(fn, *args):
+    try:
+        return fn(*args)
+    except Exception as exc:  # noqa: BLE001 - the test inspects what came back
+        return exc

@@ -13,8 +13,9 @@ import time
 
 import pytest
 
+from evaluator.client import ServiceError
 from evaluator.results import ResultsStore, RunMismatch
-from evaluator.runner import run_trials, trial_seed
+from evaluator.runner import RunAborted, run_trials, trial_seed
 
 
 def setup(config: dict) -> dict:
@@ -29,6 +30,8 @@ def run_trial(ctx: dict, spec: dict) -> dict:
         os.kill(os.getpid(), signal.SIGSEGV)
     if action == "hang":
         time.sleep(60)
+    if action == "service_down":
+        raise ServiceError("service went away")
     return {"outcome": "success" if spec["index"] % 2 == 0 else "failure", "pid": ctx["pid"], "seed": trial_seed(ctx["seed"], "t", spec["index"])}
 
 
@@ -82,3 +85,11 @@ def test_resume_with_other_parameters_is_refused(tmp_path):
     store.check_run("single", {"seed": 0, "objects": ["a", "b"]})  # same: fine
     with pytest.raises(RunMismatch, match="seed"):
         store.check_run("single", {"seed": 1, "objects": ["a", "b"]})
+
+
+def test_service_failure_stops_the_run_and_leaves_the_trial_for_a_rerun(tmp_path):
+    store = ResultsStore(tmp_path)
+    with pytest.raises(RunAborted, match="service went away"):
+        run_trials("t", __name__, _specs(["ok", "service_down", "ok", "ok"]), {"seed": 1}, store, workers=1, progress=False)
+    keys = [r["key"] for r in store.records("t")]
+    assert "t/001" not in keys and keys == ["t/000"]  # nothing after the failure, and it is retried on a rerun

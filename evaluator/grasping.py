@@ -23,11 +23,13 @@ from model.geometry import Grasps
 from model.gripper import closing_region_mask, gripper_collides
 
 from .world import camera
+from .world.labels import LabelParams
 from .world.sim_gripper import SimGripper
 
 TABLE_MARGIN = 0.10  # m: table points kept around the objects' footprint (where a hand can hit it)
 TABLE_POINTS = 3000  # at most this many table points posted (~4 mm apart over the footprint)
 MAX_APPROACH_UP = 0.0  # approach · z above this means the hand comes from below the table
+COLLISION_MARGIN = LabelParams().collision_margin  # the margin the ground-truth labels keep, 2 mm
 
 
 def worker_context(config: dict) -> dict:
@@ -66,13 +68,14 @@ def grasp_dict(grasps: Grasps, i: int) -> dict:
             "width": float(grasps.width[i]), "score": float(grasps.score[i])}
 
 
-def approach_clear(cloud: np.ndarray, grasps: Grasps, backoff: float, steps: int = 4) -> np.ndarray:
-    """(M,) bool: the open hand is free of the cloud at `steps` poses along the straight approach
-    from the pre-grasp pose (`backoff` behind) to the grasp, which the sim gripper will travel."""
+def approach_clear(cloud: np.ndarray, grasps: Grasps, backoff: float, steps: int = 5, margin: float = COLLISION_MARGIN) -> np.ndarray:
+    """(M,) bool: the open hand (boxes grown by `margin`) is free of the cloud at `steps` poses along
+    the straight approach from the pre-grasp pose (`backoff` behind) to the grasp, the path the sim
+    gripper travels; any contact on it fails the grasp."""
     clear = np.ones(len(grasps), dtype=bool)
-    for s in np.linspace(backoff, 0.0, steps, endpoint=False):
+    for s in np.linspace(backoff, 0.0, steps):
         back = Grasps(grasps.position - s * grasps.approach, grasps.rotation, grasps.width, grasps.score)
-        clear &= ~gripper_collides(cloud, back)
+        clear &= ~gripper_collides(cloud, back, margin=margin)
     return clear
 
 

@@ -125,10 +125,14 @@ def main(argv: list[str] | None = None) -> int:
         finish(store, old.get("service", {}), old.get("seed"))
         return 0
     tasks = ["ap", "single", "clutter"] if args.command == "all" else [args.command]
+    store.log_command(["python", "-m", "evaluator", *(sys.argv[1:] if argv is None else argv)])
     try:
         with GraspClient(args.url) as client:
             info = client.wait_ready(timeout=args.wait_ready)
-        service = {"url": args.url, "model": info.get("model_card", {}).get("name") or info.get("name"), "checkpoint_hash": info.get("checkpoint_hash")}
+        card = info.get("model_card", {})
+        # The card's AP was measured in process by the trainer: the report sets it beside ours.
+        service = {"url": args.url, "model": card.get("name") or info.get("name"), "checkpoint_hash": info.get("checkpoint_hash"),
+                   "preliminary": card.get("preliminary"), "card_val": card.get("val")}
         for name in tasks:
             task = importlib.import_module(TASKS[name])
             params = {**task.params(args), "seed": args.seed, "checkpoint_hash": service["checkpoint_hash"]}

@@ -113,6 +113,10 @@ class _Doc:
         self.md.append(text + "\n")
         self.html.append(f"<p>{html.escape(text)}</p>")
 
+    def code(self, text: str) -> None:
+        self.md.append(f"```\n{text}\n```\n")
+        self.html.append(f"<pre>{html.escape(text)}</pre>")
+
     def table(self, header: list[str], rows: list[list]) -> None:
         self.md.append("| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n" + "".join("| " + " | ".join(map(str, r)) + " |\n" for r in rows))
         head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
@@ -151,7 +155,26 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
     store = ResultsStore(out)
     doc = _Doc(out)
     svc = summary.get("service", {})
-    doc.para(f"Service {svc.get('url', '?')}, model {svc.get('model', '?')}, checkpoint {str(svc.get('checkpoint_hash', '?'))[:16]}; seed {summary.get('seed')}.")
+    doc.para(f"Service {svc.get('url', '?')}, model {svc.get('model', '?')}{' (marked preliminary in its card)' if svc.get('preliminary') else ''}, "
+             f"checkpoint {str(svc.get('checkpoint_hash', '?'))[:16]}; seed {summary.get('seed')}.")
+
+    headline = []
+    if "single" in summary:
+        headline.append(["single-object success", _rate(summary["single"]["success"]), "95.6% (3,000 attempts)"])
+    if "clutter" in summary:
+        c = summary["clutter"]
+        headline += [["clutter completion", _rate(c["completion"]), "85.33%"], ["clutter grasp success", _rate(c["grasp_success"]), "—"],
+                     ["clutter percent cleared", _pct(c["percent_cleared"]), "—"]]
+    if "ap" in summary:
+        a = summary["ap"]
+        where = f"{a['reference']['views']} view(s), {a['reference']['points']} points"
+        card = svc.get("card_val") or {}
+        on_card = f" ({card.get('views')} view(s), {card.get('points')} points, {card.get('clouds')} clouds)" if card else ""
+        headline += [[f"AP_H ({where})", _pct(a["overall"]["ap_h"]), "—", _pct(card.get("ap_h")) + on_card],
+                     [f"AP_E ({where})", _pct(a["overall"]["ap_e"]), "—", _pct(card.get("ap_e")) + on_card]]
+    if headline:
+        doc.heading("Headline")
+        doc.table(["figure", "this run", "the paper (its own sim and objects)", "model card (in process)"], [row + [""] * (4 - len(row)) for row in headline])
 
     if "single" in summary:
         s = summary["single"]
@@ -189,6 +212,10 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
     if latencies:
         doc.heading("Detection latency")
         doc.figure(plot_latency(latencies), "POST /detect round-trip latency over all tasks")
+
+    if store.commands():
+        doc.heading("Commands")
+        doc.code("\n".join(store.commands()))
 
     images = sorted(store.images.glob("*.png"))[:MAX_IMAGES] if store.images.exists() else []
     if images:

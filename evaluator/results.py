@@ -3,6 +3,7 @@
 Layout of OUT/:
     trials.jsonl   one record per finished trial (all tasks), appended and fsynced as it ends
     run.json       the parameters each task ran with; a rerun must match them to resume
+    commands.txt   every invocation on this folder, with its time
     summary.json   the figures, recomputed from trials.jsonl at the end of every run
     report.md, report.html, images/
 A record's `key` ("single/00042") names the trial; a rerun with the same OUT skips keys that are
@@ -13,7 +14,9 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -102,6 +105,15 @@ class ResultsStore:
             )
         runs[task] = params
         write_json_atomic(self.run_path, runs)
+
+    def log_command(self, argv: list[str]) -> None:
+        """Append the invocation to commands.txt: the report names the commands that made it."""
+        with open(self.out / "commands.txt", "a") as f:
+            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')}  {shlex.join(argv)}\n")
+
+    def commands(self) -> list[str]:
+        path = self.out / "commands.txt"
+        return path.read_text().splitlines() if path.exists() else []
 
     def load_json(self, name: str, default=None):
         path = self.out / name

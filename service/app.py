@@ -23,7 +23,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
 
-from .inference import InferencePool, Limits, ServiceError, check_options, check_points, detect_clouds
+from .inference import InferencePool, Limits, ServiceError, check_options, check_points, detect_clouds, invalid
 from .observability import Metrics, ObservabilityMiddleware, configure_logging, request_id_var
 from .payload import JSON, NPY, RAW, MAX_ERRORS, as_cloud, media_type, parse_json, parse_npy, parse_raw, read_body
 from .schemas import (
@@ -101,7 +101,7 @@ ERROR_RESPONSES = {
     code: {"model": ErrorResponse, "description": text}
     for code, text in {
         400: "Malformed body: not JSON, not N×3 float32, or an unreadable .npy.",
-        413: "Body over the size limit (GDN_MAX_BODY_BYTES); refused before it is read.",
+        413: "Body over the size limit (GDN_MAX_BODY_BYTES): refused from Content-Length before it is read, or as it streams.",
         415: "Content-Type not accepted.",
         422: "Valid syntax but invalid values: shape, non-finite numbers, point count, options.",
         503: "Not ready yet, or every inference slot is taken; see Retry-After.",
@@ -176,17 +176,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if kind == JSON:
             req = parse_json(body, DetectRequest)
             opts = query.model_copy(update={k: getattr(req, k) for k in req.model_fields_set - {"points"}})
+            check_options(opts, state.limits)
             points, loc = np.asarray(req.points, dtype=np.float64).reshape(-1, 3), ["body", "points"]
         else:
             opts, points, loc = query, (parse_raw(body) if kind == RAW else parse_npy(body)), ["body"]
-        check_options(opts, state.limits)
         check_points(points, state.limits, loc)
         return opts, [as_cloud(points)]
 
     def parse_batch(kind: str, body: bytes) -> tuple[DetectOptions, list[np.ndarray]]:
         req = parse_json(body, BatchRequest)
         if len(req.clouds) > state.limits.max_batch_clouds:
-            raise ServiceError(422, f"{len(req.clouds)} clouds posted; at most {state.limits.max_batch_clouds} per batch")
+            raise invalid(f"{len(req.clouds)} clouds posted; at most {state.limits.max_batch_clouds} per batch", ["body", "clouds"], "too_long")
         opts = DetectOptions.model_validate(req.model_dump(exclude={"clouds"}))
         check_options(opts, state.limits)
         clouds = []

@@ -23,11 +23,12 @@ from model.metrics import Rate
 from . import object_sets
 from .grasping import attempt, worker_context
 from .runner import trial_seed
-from .world import camera, scene
+from .world import camera, physics, scene
 from .world.sim_gripper import SimGripper
 
 TASK = "clutter"
 MAX_FAILURES_PER_OBJECT = 3
+SETTLE_STEPS = 480  # 2 s of simulated time at most between attempts
 PICTURES = 2  # scenes whose first attempt is drawn for the report
 
 
@@ -69,6 +70,8 @@ def run_trial(ctx: dict, spec: dict) -> dict:
     try:
         hand = SimGripper(sc.client)
         for round_ in range(4 * len(models) + 3):  # bound: every object can fail twice, plus a margin
+            if round_:  # a failed grasp may have pushed the pile: let it rest before the camera looks again
+                physics.settle(sc.client, sc.bodies, max_steps=SETTLE_STEPS)
             for body in [b for b in sc.bodies if not _in_workspace(sc, b)]:
                 fell_out.append(name_of[body])
                 sc.remove(body)

@@ -21,7 +21,7 @@ import numpy as np
 from model.metrics import Rate
 
 from . import object_sets
-from .grasping import attempt, worker_context
+from .grasping import attempt, in_workspace, worker_context
 from .runner import trial_seed
 from .world import camera, physics, scene
 from .world.sim_gripper import SimGripper
@@ -52,12 +52,6 @@ def specs(args) -> list[dict]:
 setup = worker_context
 
 
-def _in_workspace(sc, body: int) -> bool:
-    lo, hi = camera.WORKSPACE
-    pos = sc.pose(body)[:3]
-    return bool(np.all(pos[:2] >= lo[:2]) and np.all(pos[:2] <= hi[:2]) and pos[2] > -0.05)
-
-
 def run_trial(ctx: dict, spec: dict) -> dict:
     t0 = time.perf_counter()
     models = [ctx["models"].get(n) for n in spec["objects"]]
@@ -72,7 +66,7 @@ def run_trial(ctx: dict, spec: dict) -> dict:
         for round_ in range(4 * len(models) + 3):  # bound: every object can fail twice, plus a margin
             if round_:  # a failed grasp may have pushed the pile: let it rest before the camera looks again
                 physics.settle(sc.client, sc.bodies, max_steps=SETTLE_STEPS)
-            for body in [b for b in sc.bodies if not _in_workspace(sc, b)]:
+            for body in [b for b in sc.bodies if not in_workspace(sc, b)]:
                 fell_out.append(name_of[body])
                 sc.remove(body)
             if not sc.bodies:

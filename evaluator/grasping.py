@@ -43,6 +43,13 @@ def worker_context(config: dict) -> dict:
             "min_points": int(info.get("min_points", 1)), "images": Path(config["out"]) / "images"}
 
 
+def in_workspace(sc, body: int) -> bool:
+    """The body rests over the workspace (not rolled away or fallen off the table)."""
+    lo, hi = camera.WORKSPACE
+    pos = sc.pose(body)[:3]
+    return bool(np.all(pos[:2] >= lo[:2]) and np.all(pos[:2] <= hi[:2]) and pos[2] > -0.05)
+
+
 def render_scene_cloud(client: int, camera_pose: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(object points, their body ids, table points) of one view, world frame.
 

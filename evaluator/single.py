@@ -4,7 +4,8 @@ Trial i: object i mod n of the set (so every object gets its share of the attemp
 the table in a random pose, one depth view from a random camera on the world's view band, one
 attempt (evaluator.grasping): success when the object is lifted and held. Everything random
 comes from the trial seed. "No grasp" and "no feasible grasp" count as failures (the detector's);
-a broken mesh or a simulator crash is an error, reported apart and not in the rate.
+a broken mesh, a simulator crash or an object that rolls out of the workspace while settling is
+an error, reported apart and not in the rate.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from collections import defaultdict
 from model.metrics import Rate
 
 from . import object_sets
-from .grasping import attempt, worker_context
+from .grasping import attempt, in_workspace, worker_context
 from .runner import trial_seed
 from .world import camera, scene
 from .world.sim_gripper import SimGripper
@@ -43,6 +44,8 @@ def run_trial(ctx: dict, spec: dict) -> dict:
     sc = scene.make_single_object_scene(model, seed=spec["seed"])
     try:
         pose = sc.pose(sc.bodies[0])
+        if not in_workspace(sc, sc.bodies[0]):  # the scene's fault, not the detector's: not in the rate
+            return {"outcome": "error", "reason": "scene: the object did not come to rest in the workspace", "object_pose": pose}
         cam = camera.views_around(pose[:3], 1, seed=spec["seed"])[0]
         hand = SimGripper(sc.client)
         scene_s = time.perf_counter() - t0

@@ -12,6 +12,8 @@ SEED=${SEED:-0}
 TRIALS=${TRIALS:-24}
 SCENES=${SCENES:-2}
 AP_OBJECTS=${AP_OBJECTS:-3}
+# AP_DATASET=DIR: take the AP clouds from a built dataset instead of labelling AP_OBJECTS here.
+AP_DATASET=${AP_DATASET:-}
 WORKERS=${WORKERS:-2}
 mkdir -p "$OUT"
 
@@ -34,7 +36,9 @@ COMMON=(--url "$URL" --out "$OUT" --seed "$SEED" --workers "$WORKERS")
 # Progress and errors go to the terminal; each command's interim summary to $OUT/eval.log.
 "${EVAL[@]}" single "${COMMON[@]}" --wait-ready 180 --trials "$TRIALS" >"$OUT/eval.log"
 "${EVAL[@]}" clutter "${COMMON[@]}" --scenes "$SCENES" >>"$OUT/eval.log"
-"${EVAL[@]}" ap "${COMMON[@]}" --max-objects "$AP_OBJECTS" --views 1 5 20 --points 2048 1024 512 256 >>"$OUT/eval.log"
+AP_SOURCE=(--max-objects "$AP_OBJECTS")
+if [ -n "$AP_DATASET" ]; then AP_SOURCE=(--dataset "$AP_DATASET"); fi
+"${EVAL[@]}" ap "${COMMON[@]}" "${AP_SOURCE[@]}" --views 1 5 20 --points 2048 1024 512 256 >>"$OUT/eval.log"
 echo
 echo "== summary of $OUT =="
 "${EVAL[@]}" report --out "$OUT"

@@ -35,7 +35,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default %(default)s)")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds before a trial is killed and recorded as an error")
     p.add_argument("--wait-ready", type=float, default=0.0, help="seconds to wait for the service to become ready (default: fail at once)")
-    p.add_argument("--top-k", type=int, default=10, help="grasps asked from /detect per cloud")
+    p.add_argument("--top-k", type=int, default=50, help="grasps asked from /detect per cloud: the sim tasks execute the best feasible one, AP scores the top 10 (default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

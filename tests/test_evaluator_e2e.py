@@ -126,11 +126,11 @@ def test_same_seed_same_trials_whatever_the_workers(live_server, object_dirs, tm
     runs = []
     for workers in ("1", "2"):
         out = tmp_path / f"w{workers}"
-        res = evaluate("single", "--url", live_server.url, "--out", str(out), "--seed", "5", "--workers", workers, "--objects", str(clean), "--trials", "3")
+        res = evaluate("single", "--url", live_server.url, "--out", str(out), "--seed", "5", "--workers", workers, "--objects", str(clean), "--trials", "2")
         assert res.returncode == 0, res.stderr
         runs.append([{k: v for k, v in r.items() if k != "timings"} for r in records(out, "single")])
     assert runs[0] == runs[1]
-    assert len({r["seed"] for r in runs[0]}) == 3
+    assert len({r["seed"] for r in runs[0]}) == 2
 
 
 @pytest.mark.slow

@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     p.add_argument("--max-objects", type=int, default=0, help="at most this many validation objects (0: all)")
     p.add_argument("--ablation", action="append", default=[], metavar="NAME=DIR", help="checkpoints for the ablation table")
     p.add_argument("--ablation-note", default="")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
     p.add_argument("--write", action="store_true", help="store the results in the checkpoint's model card")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)

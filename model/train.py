@@ -65,7 +65,8 @@ def parse_args(argv=None):
     p.add_argument("--w-rotation", type=float, default=1.0)
     p.add_argument("--w-translation", type=float, default=1.0)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads per process")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads per process (1 by default: on the shared 2-core machine 2 threads ran 4x slower, OpenMP waits on descheduled threads)")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast on CPU for the forward pass")
     p.add_argument("--fresh", action="store_true", help="ignore OUT/last and start over")
     p.add_argument("--name", default="", help="model name in the card (default: the config name)")

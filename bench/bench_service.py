@@ -1,6 +1,6 @@
 """Service benchmark: what HTTP adds to Detector.detect, throughput, batching, server memory.
 
-    python bench/bench_service.py [--reps 30] [--seconds 8] [--threads 2]
+    python bench/bench_service.py [--reps 30] [--seconds 8] [--threads 2] [--concurrent 1]
 
 Starts a real server process (`python -m service`, shipped checkpoint) and, in this process, the
 same Detector with the same torch threads; the three forms are timed interleaved on one
@@ -120,17 +120,19 @@ def main() -> None:
     parser.add_argument("--reps", type=int, default=30)
     parser.add_argument("--seconds", type=float, default=8.0, help="per throughput level")
     parser.add_argument("--threads", type=int, default=2, help="torch threads, server and in-process alike")
+    parser.add_argument("--concurrent", type=int, default=1, help="the server's GDN_MAX_CONCURRENT")
     args = parser.parse_args()
 
     from model.detector import Detector
 
     cloud = box_scene(2048, seed=0)
-    settings = {"GDN_TORCH_THREADS": str(args.threads), "GDN_QUEUE_SIZE": "64", "GDN_LOG_LEVEL": "warning"}
+    settings = {"GDN_TORCH_THREADS": str(args.threads), "GDN_MAX_CONCURRENT": str(args.concurrent), "GDN_QUEUE_SIZE": "64",
+                "GDN_LOG_LEVEL": "warning"}
     server = start_server(Path(tempfile.mkdtemp(prefix="bench_service_")), **settings)
     try:
         detector = Detector.load(None, threads=args.threads)
         print(f"checkpoint {detector.name} ({detector.checkpoint_hash[:12]}), 2048-point cloud, torch threads {args.threads}, "
-              f"server settings {settings} (one inference at a time)")
+              f"server settings {settings}")
         with server.client() as http:
             times, added = latency(http, detector, cloud, args.reps)
             base = np.median(times["in-process Detector.detect"])

@@ -39,6 +39,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 log = logging.getLogger("service")
 MODEL_NAME = "gdn"
+INLINE_PARSE_BYTES = 256 * 1024
 WARMUP_POINTS = 2048
 
 
@@ -203,7 +204,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         kind = media_type(request, accepted)
         with state.pool.admission():
             body = await read_body(request, settings.max_body_bytes)
-            opts, clouds = await run_in_threadpool(parse, kind, body)
+            # A small body parses in about a millisecond on the loop; a hop to a thread costs several
+            # on a busy CPU. A large one goes to a thread so that it never stalls the loop.
+            if len(body) <= INLINE_PARSE_BYTES:
+                opts, clouds = parse(kind, body)
+            else:
+                opts, clouds = await run_in_threadpool(parse, kind, body)
             parsed = time.perf_counter()
             outcome, queue_s = await state.pool.run(detect_clouds, state.detector, clouds, opts)
         timings = {"parse_s": parsed - started, "queue_s": queue_s, **outcome.timings, "total_s": time.perf_counter() - started}

@@ -14,7 +14,8 @@ than `min_enclosed` object points in the closing region. Collision and enclosure
 `model.gripper.gripper_collides` and `closing_region_mask`, the service's own filters.
 Label: good when both contact patches (object points within `patch` of each finger's first
 contact) have a mean normal inside the friction cone of half-angle atan(mu) about the closing
-line; bad otherwise. `width` is the opening the grasp needs (distance between the contacts).
+line; bad when one of them lies outside the wider cone atan(bad_mu); neither (dropped) between.
+`width` is the opening the grasp needs (distance between the contacts).
 
 `label_object(model, pose, params)` returns a `Labels`; `cached_labels` caches it per object,
 pose and parameters (same seed, same labels).
@@ -36,22 +37,29 @@ from model.gripper import DEFAULT_GRIPPER, GripperSpec, closing_region_mask, gri
 from .objects import ObjectModel, cache_dir, spec_key
 from .scene import object_pose_matrix
 
-LABELLER_VERSION = 1
+LABELLER_VERSION = 2
 
 
 @dataclass(frozen=True)
 class LabelParams:
-    mu: float = 0.5  # friction coefficient of the antipodal test (the sim's finger-object mu)
+    # Antipodal test: good when both contact normals lie within atan(mu) of the closing line, bad
+    # when one lies beyond atan(bad_mu); in between a grasp is neither (not kept). mu = 0.4 (22°)
+    # is a margin below the simulated finger friction 0.5; bad_mu = tan 60° is clearly outside.
+    # Physics (validate_labels) shows why the gap: with a squeeze that just holds the object,
+    # grasps with contacts at 25-60° succeed a third to a half of the time: they blur both classes.
+    mu: float = 0.4
+    bad_mu: float = 1.732
     n_points: int = 1200  # surface points for collision, enclosure and contacts (~5 mm apart)
     n_coarse: int = 250  # of them, the subset for the cheap first pass
     n_anchors: int = 1500  # anchor points per round
     n_approach: int = 4  # approach directions tried per anchor
-    max_tilt_deg: float = 45.0  # closing axis drawn within this angle of the anchor's normal
+    max_tilt_deg: float = 60.0  # closing axis drawn within this angle of the anchor's normal
     collision_margin: float = 0.002  # m: the hand's boxes grow by this for the collision test
     table_clearance: float = 0.003  # m: the hand stays this far above the table top
     backoff: float = 0.05  # m: pre-grasp distance behind the grasp along the approach
     min_enclosed: int = 10  # object points the closing region must hold
     patch: float = 0.002  # m: contact patch depth
+    min_contact_depth: float = 0.006  # m: a good grasp's contacts reach this far in from the fingertips
     target_good: int = 500  # stop sampling once this many good grasps are found
     max_bad: int = 300  # keep at most this many bad ones (seeded subsample)
     batch: int = 250  # hands per full check
@@ -64,7 +72,7 @@ class LabelParams:
 
 @dataclass
 class Labels:
-    grasps: Grasps  # world frame; score = 1 for good, 0 for bad
+    grasps: Grasps  # world frame; score = the larger contact angle to the closing line, degrees
     good: np.ndarray  # (G,) bool
     n_candidates: int  # candidates sampled in all (before rejection)
 
@@ -131,9 +139,14 @@ def _candidates(points, normals, rng, params: LabelParams, gripper: GripperSpec,
     return g
 
 
+def _local_axis(points: np.ndarray, grasps: Grasps, axes: np.ndarray) -> np.ndarray:
+    """(N, M) coordinate of each point along each grasp's given axis (one unit vector per grasp)."""
+    return points @ axes.T - np.sum(grasps.position * axes, axis=1)
+
+
 def _local_y(points: np.ndarray, grasps: Grasps) -> np.ndarray:
-    """(M, N) coordinate of each point along each grasp's closing axis."""
-    return points @ grasps.closing.T - np.sum(grasps.position * grasps.closing, axis=1)  # (N, M)
+    """(N, M) coordinate of each point along each grasp's closing axis."""
+    return _local_axis(points, grasps, grasps.closing)
 
 
 def _extremes(mask: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -206,10 +219,19 @@ def _label_batch(points, normals, g: Grasps, params: LabelParams, gripper: Gripp
     cos_cone = np.cos(np.arctan(params.mu))
     cos_l = np.sum(n_left * g.closing, 1) / np.maximum(np.linalg.norm(n_left, axis=1), 1e-12)
     cos_r = -np.sum(n_right * g.closing, 1) / np.maximum(np.linalg.norm(n_right, axis=1), 1e-12)
-    good = (cos_l >= cos_cone) & (cos_r >= cos_cone)
+    worst = np.minimum(cos_l, cos_r)
+    # Each finger must meet the object at least min_contact_depth in from its tip: a grasp held
+    # by the fingertips alone pivots out under gravity (physics says so, see validate_labels).
+    x = _local_axis(points, g, g.approach).T
+    reach = gripper.finger_depth / 2 - params.min_contact_depth
+    deep = (np.where(left, x, np.inf).min(1) <= reach) & (np.where(right, x, np.inf).min(1) <= reach)
+    good = (worst >= cos_cone) & deep
+    decided = good | (worst <= np.cos(np.arctan(params.bad_mu)))
     g.width = ymax - ymin
-    g.score = good.astype(np.float64)
-    return g, good
+    # score: the larger of the two contact angles to the closing line, degrees (for analysis)
+    g.score = np.rad2deg(np.arccos(np.clip(worst, -1, 1)))
+    keep = np.flatnonzero(decided)
+    return (g[keep] if len(keep) else Grasps.empty()), good[keep]
 
 
 def label_object(model: ObjectModel, pose: np.ndarray | None = None, params: LabelParams = LabelParams(),
@@ -259,11 +281,11 @@ def cached_labels(model: ObjectModel, pose: np.ndarray, params: LabelParams = La
     path = cache_dir() / "labels" / f"{model.name}-{hashlib.sha256(blob.encode()).hexdigest()[:16]}.npz"
     if path.exists():
         with np.load(path) as z:
-            return Labels(Grasps(z["position"], z["rotation"], z["width"], z["good"].astype(float)), z["good"], int(z["n_candidates"]))
+            return Labels(Grasps(z["position"], z["rotation"], z["width"], z["score"]), z["good"], int(z["n_candidates"]))
     labels = label_object(model, pose, params, gripper)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
     g = labels.grasps
-    np.savez(tmp, position=g.position, rotation=g.rotation, width=g.width, good=labels.good, n_candidates=labels.n_candidates)
+    np.savez(tmp, position=g.position, rotation=g.rotation, width=g.width, score=g.score, good=labels.good, n_candidates=labels.n_candidates)
     os.replace(tmp, path)
     return labels

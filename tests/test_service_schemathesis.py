@@ -99,7 +99,8 @@ def test_schemathesis_finds_no_failures(tiny_server, tmp_path):
         "--seed", str(SEED), "--workers", "1", "--request-timeout", "60", "--no-shrink",
         "--report", "junit", "--report-dir", str(tmp_path),
     ]
-    env = {**os.environ, "SCHEMATHESIS_HOOKS": Path(__file__).stem, "PYTHONPATH": str(Path(__file__).parent)}
+    path = os.pathsep.join(p for p in (str(Path(__file__).parent), os.environ.get("PYTHONPATH")) if p)
+    env = {**os.environ, "SCHEMATHESIS_HOOKS": Path(__file__).stem, "PYTHONPATH": path}
     run = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
     print(run.stdout[-6000:])
     assert run.returncode == 0, f"schemathesis failed (exit {run.returncode}):\n{run.stdout[-12000:]}\n{run.stderr[-3000:]}"

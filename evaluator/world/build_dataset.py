@@ -53,7 +53,7 @@ def build_params(args) -> dict:
         "n_views": args.views,
         "max_points_per_view": args.max_view_points,
         "depth_noise_sigma_at_1m": args.noise,
-        "labels": asdict(replace(LabelParams(), seed=0)) | {"labeller_version": LABELLER_VERSION, "seed": "per object: object_seed(seed, name)"},
+        "labels": asdict(replace(label_params(args.label_param), seed=0)) | {"labeller_version": LABELLER_VERSION, "seed": "per object: object_seed(seed, name)"},
         "intrinsics": camera.DEFAULT_INTRINSICS.to_dict(),
         "view_sampling": asdict(camera.ViewSampling()),
         "workspace": [v.tolist() for v in camera.WORKSPACE],
@@ -61,6 +61,19 @@ def build_params(args) -> dict:
         "gripper": DEFAULT_GRIPPER.to_dict(),
         "physics": {k: getattr(physics, k) for k in dir(physics) if k.isupper()},
     }
+
+
+def label_params(overrides: list[str] | None):
+    """LabelParams with KEY=VALUE overrides (e.g. n_anchors=300), each value of the field's type."""
+    from .labels import LabelParams
+
+    params = LabelParams()
+    for item in overrides or []:
+        key, _, value = item.partition("=")
+        if key not in LabelParams.__dataclass_fields__ or key == "seed" or not value:
+            raise SystemExit(f"--label-param {item!r}: expected KEY=VALUE with KEY one of {sorted(set(LabelParams.__dataclass_fields__) - {'seed'})}")
+        params = replace(params, **{key: type(getattr(params, key))(value)})
+    return params
 
 
 def select_objects(args) -> list[tuple]:
@@ -235,6 +248,7 @@ def parse_args(argv=None):
     ap.add_argument("--views", type=int, default=N_VIEWS)
     ap.add_argument("--max-view-points", type=int, default=2048, help="each view's cloud is subsampled to at most this (seeded)")
     ap.add_argument("--noise", type=float, default=0.0, help="depth noise sigma at 1 m, metres (0: none)")
+    ap.add_argument("--label-param", action="append", default=[], metavar="KEY=VALUE", help="override a labels.LabelParams field (repeatable)")
     args = ap.parse_args(argv)
     if args.workers < 1 or (args.limit is not None and args.limit < 1) or args.views < 1:
         ap.error("--workers, --limit and --views must be positive")

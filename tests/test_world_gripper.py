@@ -1,0 +1,100 @@
+"""The simulated gripper and the gripper geometry, against real PyBullet contacts (issue 3)."""
+
+import numpy as np
+import pybullet as p
+import pytest
+import trimesh
+
+from evaluator.world import physics, scene
+from evaluator.world.sim_gripper import SimGripper
+from model.geometry import Grasps, rotation_from_approach_closing
+from model.gripper import DEFAULT_GRIPPER as G
+from model.gripper import closing_region_mask, gripper_collides
+
+W, D, T, H, P = G.max_opening, G.finger_depth, G.finger_thickness, G.finger_height, G.palm_depth
+TOP_DOWN = rotation_from_approach_closing([0, 0, -1.0], [0, 1.0, 0])
+
+
+def make_box(client, half, centre, mass=0.0):
+    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half), physicsClientId=client)
+    body = p.createMultiBody(mass, col, -1, list(centre), physicsClientId=client)
+    p.changeDynamics(body, -1, lateralFriction=1.0, physicsClientId=client)
+    return body
+
+
+# Boxes (centre, half extents) in the grasp frame of a hand at the origin, and what they must give.
+CASES = {
+    "inside the closing region": ((0, 0, 0), (0.015, 0.015, 0.015), False, True),
+    "through the left finger": ((0, W / 2 + T / 2, 0), (0.003, 0.003, 0.003), True, False),
+    "through the palm": ((-D / 2 - P / 2, 0, 0), (0.005, 0.005, 0.005), True, False),
+    "beyond the fingertips": ((D / 2 + 0.01, 0, 0), (0.005, 0.005, 0.005), False, False),
+    "beside the fingers in z": ((0, 0, H / 2 + 0.008), (0.005, 0.005, 0.005), False, False),
+    "wider than the opening": ((0, 0, 0), (0.005, W / 2 + 0.01, 0.005), True, True),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_collision_and_closing_region_agree_with_pybullet(case):
+    centre, half, collides, encloses = CASES[case]
+    client = physics.connect()
+    try:
+        hand = SimGripper(client)
+        # A rotated, shifted hand, so frames and not just axes are compared.
+        R = rotation_from_approach_closing([0.3, -0.2, -1.0], [1.0, 0.4, 0.0])
+        t = np.array([0.1, -0.05, 0.5])
+        hand._teleport(t, Grasps(t, R, W, 0).quaternion()[0])
+        q = Grasps(t, R, W, 0).quaternion()[0]
+        world_centre = R @ np.array(centre) + t
+        box = make_box(client, half, world_centre)
+        p.resetBasePositionAndOrientation(box, world_centre, q, physicsClientId=client)
+        p.performCollisionDetection(physicsClientId=client)
+        touching = any(c[8] < 0 for c in p.getClosestPoints(hand.body, box, 0.0, physicsClientId=client))
+        surface = trimesh.creation.box(2 * np.array(half)).sample(6000, seed=0) @ R.T + world_centre
+        grasp = Grasps(t, R, W, 0)
+        assert touching == collides, "PyBullet contact"
+        assert bool(gripper_collides(surface, grasp)[0]) == collides, "model.gripper.gripper_collides"
+        assert bool(closing_region_mask(surface, grasp)[0].any()) == encloses
+    finally:
+        physics.disconnect(client)
+
+
+@pytest.fixture()
+def table_scene():
+    sc = scene.empty_scene()
+    yield sc
+    sc.close()
+
+
+def test_gripper_lifts_a_box_between_its_fingers(table_scene):
+    client = table_scene.client
+    box = make_box(client, (0.02, 0.02, 0.02), (0, 0, 0.02), mass=0.1)
+    physics.settle(client, [box])
+    out = SimGripper(client).execute([0, 0, 0.03], TOP_DOWN, box)
+    assert out.success, out
+    assert out.reason == "success" and out.lift_height > 0.1
+    assert 0.035 < out.opening < 0.045  # closed on the 4 cm box
+
+
+def test_empty_grasp_fails(table_scene):
+    client = table_scene.client
+    box = make_box(client, (0.02, 0.02, 0.02), (0.3, 0.3, 0.02), mass=0.1)
+    out = SimGripper(client).execute([0, 0, 0.03], TOP_DOWN, box)
+    assert not out.success and out.reason == "empty_grasp"
+    assert out.opening < 0.005  # the fingers closed on nothing
+
+
+def test_contact_before_closing_fails(table_scene):
+    client = table_scene.client
+    box = make_box(client, (0.02, 0.02, 0.02), (0, 0, 0.02), mass=0.1)
+    physics.settle(client, [box])
+    # Shifted along the closing axis: the right finger comes down onto the box's top.
+    out = SimGripper(client).execute([0, 0.045, 0.03], TOP_DOWN, box)
+    assert not out.success and out.reason == "contact_before_closing"
+    z = p.getBasePositionAndOrientation(box, physicsClientId=client)[0][2]
+    assert abs(z - 0.02) < 0.005  # and the hand stopped there
+
+
+def test_bad_rotation_is_refused(table_scene):
+    hand = SimGripper(table_scene.client)
+    with pytest.raises(ValueError, match="orthonormal"):
+        hand.execute([0, 0, 0.1], np.ones((3, 3)), 0)

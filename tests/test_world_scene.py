@@ -1,0 +1,115 @@
+"""The simulated world's scenes and cameras, in real PyBullet (issue 3)."""
+
+import numpy as np
+import pybullet as p
+import pytest
+from scipy.spatial import cKDTree
+
+from evaluator.world import camera, objects, scene
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+
+@pytest.fixture(scope="module")
+def models():
+    specs = objects.random_urdfs_objects()
+    return [objects.load_object(specs[i]) for i in (0, 1, 3, 4, 5, 6, 7)]
+
+
+def test_split_is_4_to_1_by_identity_and_covers_the_set():
+    train, val = objects.split_names("train"), objects.split_names("val")
+    assert len(train) == 800 and len(val) == 200
+    assert not set(train) & set(val)
+    assert set(train) | set(val) == {s.name for s in objects.random_urdfs_objects()}
+
+
+def test_concave_object_gets_its_convex_pieces(models):
+    m = models[0]  # random_urdfs 000: five overlapping cubes, far from convex
+    assert len(m.parts) == 5
+    c = scene.empty_scene()
+    body = objects.spawn(c.client, m)
+    assert len(p.getCollisionShapeData(body, -1, physicsClientId=c.client)) == 5
+    c.close()
+    # Hidden faces (inside another cube) are not surface: no sample lies inside a piece.
+    pts, _ = m.sample_surface(2000, seed=0)
+    assert not m.inside(pts).any()
+
+
+def test_single_object_scene_is_deterministic_and_at_rest(models):
+    poses = []
+    for seed in (3, 3, 4):
+        sc = scene.make_single_object_scene(models[1], seed=seed)
+        poses.append(sc.pose(sc.bodies[0]))
+        lin, ang = p.getBaseVelocity(sc.bodies[0], physicsClientId=sc.client)
+        assert max(map(abs, lin)) < 1e-2
+        sc.close()
+    np.testing.assert_allclose(poses[0], poses[1], atol=1e-9)
+    assert np.abs(poses[0] - poses[2]).max() > 1e-3
+    assert 0.0 < poses[0][2] < 0.1  # on the table, not through it
+
+
+def test_clutter_scene_is_deterministic(models):
+    def poses(seed):
+        sc = scene.make_clutter_scene(models, seed=seed)
+        out = np.stack([sc.pose(b) for b in sc.bodies])
+        sc.close()
+        return out
+
+    a, b = poses(1), poses(1)
+    assert a.shape == (7, 7)
+    np.testing.assert_allclose(a, b, atol=1e-9)
+    assert (a[:, 2] > -0.01).all()
+
+
+def test_table_depth_backprojects_onto_the_table_plane():
+    sc = scene.empty_scene()
+    T = camera.look_at([0.3, 0.1, 0.5], [0.0, 0.0, 0.0])
+    pts = camera.depth_to_points(camera.render_depth(sc.client, T), T)
+    sc.close()
+    assert len(pts) > 100_000
+    assert np.abs(pts[:, 2]).max() < 1e-3  # a wrong focal length or principal point tilts this
+
+
+def test_fused_cloud_lies_on_the_object_surface(models):
+    m = models[0]
+    sc = scene.make_single_object_scene(m, seed=0)
+    pose = sc.pose(sc.bodies[0])
+    views = camera.views_around(pose[:3], 5, seed=0)
+    clouds = camera.render_views(sc.client, views)
+    sc.close()
+    cloud = camera.fuse(clouds)
+    assert len(cloud) > 5000 and (cloud[:, 2] > camera.TABLE_CLEARANCE).all()
+    R, t = scene.object_pose_matrix(pose)
+    surface, _ = m.sample_surface(200_000, seed=1)
+    d, _ = cKDTree(surface @ R.T + t).query(cloud)
+    assert np.percentile(d, 99) < 0.002 and d.max() < 0.004
+    # Views see different sides: fused points cover more of the surface than one view.
+    probe = surface[:3000] @ R.T + t
+    probe = probe[probe[:, 2] > 0.003]  # the resting face is hidden by the table from every view
+
+    def covered(c):
+        return float(np.mean(cKDTree(c).query(probe)[0] < 0.003))
+
+    assert covered(cloud) > covered(clouds[0]) + 0.1
+
+
+def test_noise_and_subsampling_are_seeded():
+    pts = np.random.default_rng(0).normal(size=(5000, 3))
+    a, b = camera.subsample(pts, 1024, seed=2), camera.subsample(pts, 1024, seed=2)
+    assert len(a) == 1024 and np.array_equal(a, b)
+    assert not np.array_equal(a, camera.subsample(pts, 1024, seed=3))
+    depth = np.full((4, 4), 0.5)
+    n1, n2 = camera.add_depth_noise(depth, 7), camera.add_depth_noise(depth, 7)
+    assert np.array_equal(n1, n2) and not np.array_equal(n1, depth)
+
+
+def test_folder_of_bare_meshes_needs_an_explicit_scale(tmp_path):
+    import trimesh
+
+    trimesh.creation.box([40, 40, 40]).export(tmp_path / "cube.stl")
+    with pytest.raises(ValueError, match="scale"):
+        objects.folder_objects(tmp_path)
+    (spec,) = objects.folder_objects(tmp_path, scale=0.001)
+    assert np.allclose(objects.load_object(spec).mesh.extents, 0.04)
+    with pytest.raises(objects.BrokenMeshError, match="implausible"):
+        objects.load_object(objects.ObjectSpec("cube", spec.mesh_path, 1.0))  # 40 m: wrong units

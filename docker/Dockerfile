@@ -29,7 +29,9 @@ ARG TORCH_SOURCE=https://download.pytorch.org/whl/cpu
 ARG TORCH_VERSION=2.13.0
 RUN python -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
-COPY docker/wheels/ /tmp/wheels/
+# torch's wheel only (README.md is there so the wildcard may match nothing): other wheels in the
+# folder, e.g. the evaluator's, do not invalidate this layer
+COPY docker/wheels/README.md docker/wheels/torch-* /tmp/wheels/
 # torch alone first, without its dependencies: a cached layer that survives code changes; the
 # project's install below resolves torch's own dependencies from the index. Then ~190 MB the
 # service never uses go: C++ unit-test binaries and the headers for building extensions (eager

@@ -263,3 +263,33 @@ def test_image_and_compose(stack: dict) -> None:
     hc = _run(["podman", "healthcheck", "run", stack["container"]], env=env, check=False)
     assert hc.returncode == 0, f"podman healthcheck run: rc {hc.returncode} {hc.stdout} {hc.stderr}"
     assert ready  # the readiness body parsed as JSON
+
+
+@pytest.mark.skipif(os.environ.get("GDN_CONTAINER_EVAL") != "1",
+                    reason="the eval profile's image is another ~1 GB build: GDN_CONTAINER_EVAL=1")
+def test_eval_profile_runs_against_the_service(stack: dict) -> None:
+    """`--profile eval`: the evaluator's image runs a short single-object task against `service`."""
+    _wait_ready(stack)
+    env = {**stack["env"]}
+    if not sorted(WHEELS.glob("pybullet-*.whl")):  # a wheel saves a long source build, if one is at hand
+        _run([sys.executable, "-m", "pip", "download", "pybullet==3.2.7", "--no-deps", "--only-binary", ":all:",
+              "-d", str(WHEELS)], env=dict(os.environ), timeout=600, check=False)
+    compose = [*stack["compose"], "--profile", "eval"]
+    t = time.perf_counter()
+    _run([*compose, "build", "eval"], env=env, cwd=DOCKER, timeout=1500, log=STATE / "last-eval-build.log")
+    TIMINGS["eval_image_build_s"] = round(time.perf_counter() - t, 1)
+    size = int(_run(["podman", "image", "inspect", "--format", "{{.Size}}", "localhost/gdn-grasp-eval:latest"],
+                    env=env).stdout.strip())
+    TIMINGS["eval_image_size_mb"] = round(size / 1e6, 1)
+
+    t = time.perf_counter()
+    proc = _run([*compose, "run", "--rm", "--no-deps", "eval", "single", "--url", "http://service:8000",
+                 "--trials", "2", "--workers", "1", "--out", "/home/gdn/results", "--wait-ready", "120",
+                 "--no-progress"], env=env, cwd=DOCKER, timeout=900, check=False, log=STATE / "last-eval-run.log")
+    TIMINGS["eval_single_2_trials_s"] = round(time.perf_counter() - t, 1)
+    assert proc.returncode == 0, f"eval exited {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    summary = [line for line in proc.stdout.splitlines() if line.startswith("single : success")]
+    assert summary, proc.stdout[-2000:]
+    TIMINGS["eval_single_summary"] = summary[-1]
+    # trials ran (a failed grasp is the model's business; an error is the image's)
+    assert summary[-1].endswith("errors 0"), proc.stdout[-3000:]

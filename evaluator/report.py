@@ -213,13 +213,12 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
         doc.heading("Detection latency")
         doc.figure(plot_latency(latencies), "POST /detect round-trip latency over all tasks")
 
-    if store.commands():
-        doc.heading("Commands")
-        doc.code("\n".join(store.commands()))
-
     images = sorted(store.images.glob("*.png"))[:MAX_IMAGES] if store.images.exists() else []
     if images:
         doc.heading("Executed grasps")
         for path in images:
             doc.figure(path.read_bytes(), f"{path.stem}", name=f"grasp_{path.name}")
+    if store.commands():
+        doc.heading("Commands")
+        doc.code("\n".join(store.commands()))
     return doc.write("GDN grasp evaluation")

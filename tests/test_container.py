@@ -132,15 +132,22 @@ def stack(podman_env: dict, torch_wheel: Path):
         yield {"env": env, "port": port, "container": names[0], "image": image, "up_started": t,
                "compose": compose}
     finally:
-        t_down = time.perf_counter()
+        # a graceful stop first: SIGTERM reaches uvicorn as PID 1 (exec-form CMD), which drains
+        # and exits at once when idle; a command that swallowed it would take stop_grace_period
+        t_stop = time.perf_counter()
+        stopped = _run([*compose, "stop"], env=env, cwd=DOCKER, timeout=120, check=False)
+        TIMINGS["graceful_stop_s"] = round(time.perf_counter() - t_stop, 1)
         logs = _run(["podman", "logs", "--tail", "200", f"{project}_service_1"], env=env, check=False)
         (STATE / "last-service.log").write_text(logs.stdout + logs.stderr)
+        t_down = time.perf_counter()
         _run([*compose, "down", "-t", "0", "-v"], env=env, cwd=DOCKER, timeout=300, check=False)
         TIMINGS["down_s"] = round(time.perf_counter() - t_down, 1)
         left = _run(["podman", "ps", "-a", "--filter", f"label=io.podman.compose.project={project}",
                      "--format", "{{.Names}}"], env=env, check=False).stdout.split()
         _report()
         assert not left, f"containers left after down: {left}"
+        assert stopped.returncode == 0 and TIMINGS["graceful_stop_s"] < 20, (
+            f"graceful stop took {TIMINGS['graceful_stop_s']} s (rc {stopped.returncode}): SIGTERM not handled?")
 
 
 def _report() -> None:

@@ -113,3 +113,24 @@ def test_folder_of_bare_meshes_needs_an_explicit_scale(tmp_path):
     assert np.allclose(objects.load_object(spec).mesh.extents, 0.04)
     with pytest.raises(objects.BrokenMeshError, match="implausible"):
         objects.load_object(objects.ObjectSpec("cube", spec.mesh_path, 1.0))  # 40 m: wrong units
+
+
+def test_concave_mesh_is_decomposed_so_its_hole_stays_open(tmp_path, monkeypatch):
+    import trimesh
+
+    monkeypatch.setenv("GDN_WORLD_CACHE", str(tmp_path / "cache"))
+    trimesh.creation.annulus(r_min=0.02, r_max=0.035, height=0.03).export(tmp_path / "ring.obj")
+    (spec,) = objects.folder_objects(tmp_path, scale=1.0)
+    ring = objects.load_object(spec)
+    assert len(ring.parts) > 1  # one convex hull would fill the hole
+    sc = scene.empty_scene()
+    body = objects.spawn(sc.client, ring, [0, 0, 0.015])
+    p.changeDynamics(body, -1, mass=0, physicsClientId=sc.client)  # hold the ring still
+    ball = p.createMultiBody(0.01, p.createCollisionShape(p.GEOM_SPHERE, radius=0.01, physicsClientId=sc.client), -1,
+                             [0, 0, 0.06], physicsClientId=sc.client)
+    from evaluator.world import physics
+
+    physics.step(sc.client, 240)
+    z = p.getBasePositionAndOrientation(ball, physicsClientId=sc.client)[0][2]
+    sc.close()
+    assert z < 0.012, "the ball fell through the hole onto the table"

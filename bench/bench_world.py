@@ -1,0 +1,82 @@
+"""Figures of the simulated world (issue 3): labelling and rendering time per object, the
+projected full-build time, label counts, dataset size and the physics validation of labels.
+
+    .venv/bin/python bench/bench_world.py                       # 5 val objects, 10 labels/class each
+    .venv/bin/python bench/bench_world.py --objects 10 --per-class 20 --dataset datasets/random_urdfs
+
+Times are CPU-bound, single-threaded, measured with a fresh label cache; the projection assumes
+the 2 workers each have a core of their own. Never pass/fail on time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--objects", type=int, default=5, help="val objects to time")
+    ap.add_argument("--per-class", type=int, default=10, help="labels per class and object executed in physics")
+    ap.add_argument("--dataset", default=None, help="also report counts and size of this built dataset")
+    args = ap.parse_args()
+    os.environ["GDN_WORLD_CACHE"] = tempfile.mkdtemp(prefix="bench_world_")  # nothing cached: real cost
+
+    from evaluator.world import camera, objects, scene
+    from evaluator.world.build_dataset import N_VIEWS, object_seed
+    from evaluator.world.labels import LabelParams, cached_labels
+    from evaluator.world.validate_labels import main as validate_main
+
+    specs = {s.name: s for s in objects.random_urdfs_objects()}
+    names = objects.split_names("val")[: args.objects]
+    t_load, t_scene, t_label, t_render, goods, bads, points = [], [], [], [], [], [], []
+    for name in names:
+        t0 = time.process_time()
+        model = objects.load_object(specs[name])
+        t1 = time.process_time()
+        s = object_seed(0, name)
+        sc = scene.make_single_object_scene(model, seed=s)
+        pose = sc.pose(sc.bodies[0])
+        t2 = time.process_time()
+        labels = cached_labels(model, pose, LabelParams(seed=s))  # fresh cache: labelled now, reused below
+        t3 = time.process_time()
+        clouds = camera.render_views(sc.client, camera.views_around(pose[:3], N_VIEWS, seed=s), max_points_per_view=2048, seed=s)
+        t4 = time.process_time()
+        sc.close()
+        t_load.append(t1 - t0), t_scene.append(t2 - t1), t_label.append(t3 - t2), t_render.append(t4 - t3)
+        goods.append(labels.n_good), bads.append(labels.n_bad), points.append(sum(map(len, clouds)))
+        print(f"  object {name}: load {t1 - t0:.2f} s, scene {t2 - t1:.2f} s, label {t3 - t2:.2f} s "
+              f"({labels.n_good} good, {labels.n_bad} bad), render {N_VIEWS} views {t4 - t3:.2f} s")
+    per_obj = np.mean(t_load) + np.mean(t_scene) + np.mean(t_label) + np.mean(t_render)
+    print(f"labelling: {np.mean(t_label):.2f} s per object (CPU), median {np.median(t_label):.2f}, max {np.max(t_label):.2f}")
+    print(f"rendering {N_VIEWS} views: {np.mean(t_render):.2f} s per object (CPU)")
+    print(f"whole object (load + settle + label + render): {per_obj:.2f} s")
+    print(f"projected full build, 1,000 objects, 2 workers: {1000 * per_obj / 2 / 60:.1f} min (goal <= 60 min)")
+    print(f"labels per object over {len(names)} objects: good median {np.median(goods):.0f}, min {np.min(goods)}; "
+          f"bad median {np.median(bads):.0f}, min {np.min(bads)}")
+    if args.dataset:
+        d = Path(args.dataset)
+        m = json.loads((d / "manifest.json").read_text())
+        g = [o["n_good"] for o in m["objects"]]
+        b = [o["n_bad"] for o in m["objects"]]
+        size = sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
+        print(f"dataset {d}: {len(g)} objects, {len(m['failures'])} failures, complete={m['complete']}; good median "
+              f"{np.median(g):.0f}, min {min(g)}; bad median {np.median(b):.0f}, min {min(b)}; "
+              f"{size / 1e6:.1f} MB on disk ({size / max(len(g), 1) / 1e6:.2f} MB per object, "
+              f"{size / max(len(g), 1) * 1000 / 1e9:.2f} GB projected for 1,000)")
+    print("physics validation of labels (fresh labels of these objects):")
+    validate_main(["--split", "val", "--limit", str(args.objects), "--per-class", str(args.per_class)])
+
+
+if __name__ == "__main__":
+    main()

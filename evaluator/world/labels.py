@@ -14,7 +14,8 @@ than `min_enclosed` object points in the closing region. Collision and enclosure
 `model.gripper.gripper_collides` and `closing_region_mask`, the service's own filters.
 Label: good when both contact patches (object points within `patch` of each finger's first
 contact) have a mean normal inside the friction cone of half-angle atan(mu) about the closing
-line; bad when one of them lies outside the wider cone atan(bad_mu); neither (dropped) between.
+line; bad when one of them lies outside the wider cone atan(bad_mu) and one finger meets only
+an edge or a point (patch narrower than `bad_max_patch`); neither (dropped) otherwise.
 `width` is the opening the grasp needs (distance between the contacts).
 
 `label_object(model, pose, params)` returns a `Labels`; `cached_labels` caches it per object,
@@ -37,7 +38,7 @@ from model.gripper import DEFAULT_GRIPPER, GripperSpec, closing_region_mask, gri
 from .objects import ObjectModel, cache_dir, spec_key
 from .scene import object_pose_matrix
 
-LABELLER_VERSION = 2
+LABELLER_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,7 @@ class LabelParams:
     # grasps with contacts at 25-60° succeed a third to a half of the time: they blur both classes.
     mu: float = 0.4
     bad_mu: float = 1.732
+    bad_max_patch: float = 0.002  # m: a bad grasp's narrower contact patch spans less (x + z extent)
     n_points: int = 1200  # surface points for collision, enclosure and contacts (~5 mm apart)
     n_coarse: int = 250  # of them, the subset for the cheap first pass
     n_anchors: int = 1500  # anchor points per round
@@ -63,7 +65,7 @@ class LabelParams:
     target_good: int = 500  # stop sampling once this many good grasps are found
     max_bad: int = 300  # keep at most this many bad ones (seeded subsample)
     batch: int = 250  # hands per full check
-    max_rounds: int = 4
+    max_rounds: int = 6
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -226,7 +228,16 @@ def _label_batch(points, normals, g: Grasps, params: LabelParams, gripper: Gripp
     reach = gripper.finger_depth / 2 - params.min_contact_depth
     deep = (np.where(left, x, np.inf).min(1) <= reach) & (np.where(right, x, np.inf).min(1) <= reach)
     good = (worst >= cos_cone) & deep
-    decided = good | (worst <= np.cos(np.arctan(params.bad_mu)))
+    # Bad: outside the wide cone, and one finger meets only an edge or a point (its patch spans
+    # less than bad_max_patch): a pad pressing a real area of face still holds often (physics).
+    zc = _local_axis(points, g, g.rotation[:, :, 2]).T
+
+    def span(side):
+        return sum(np.where(side, c, -np.inf).max(1) - np.where(side, c, np.inf).min(1) for c in (x, zc))
+
+    narrow = np.minimum(span(left), span(right)) < params.bad_max_patch
+    bad = (worst <= np.cos(np.arctan(params.bad_mu))) & narrow & ~good
+    decided = good | bad
     g.width = ymax - ymin
     # score: the larger of the two contact angles to the closing line, degrees (for analysis)
     g.score = np.rad2deg(np.arccos(np.clip(worst, -1, 1)))
@@ -246,10 +257,11 @@ def label_object(model: ObjectModel, pose: np.ndarray | None = None, params: Lab
     else:
         table_z = None
     goods, bads, n_cand, n_good, n_bad = [], [], 0, 0, 0
-    for _ in range(params.max_rounds):
-        # Once there are enough bad grasps, tilt less: the candidates are then mostly antipodal
-        # (only what is sampled changes; every label is still decided by the same test).
-        tilt = params.max_tilt_deg if n_bad < params.max_bad else np.rad2deg(np.arctan(params.mu))
+    for r in range(params.max_rounds):
+        # Every other round, and every round once there are enough bad grasps, tilts less: those
+        # candidates are mostly antipodal (only what is sampled changes; the test stays the same).
+        wide = n_bad < params.max_bad and r % 2 == 0
+        tilt = params.max_tilt_deg if wide else np.rad2deg(np.arctan(params.mu))
         g = _candidates(pts, nrm, rng, params, gripper, table_z, tilt)
         n_cand += params.n_anchors * params.n_approach
         # A coarse pass on a random subset of the points (the sample is in random order) drops

@@ -7,7 +7,7 @@
     python -m evaluator report --out runs/eval          # rebuild the report from the folder
 
 Rerunning with the same --out resumes: finished trials are skipped. Exit codes: 0 done,
-2 the service is unreachable / not ready or went away (rerun to resume), 3 bad arguments.
+2 bad arguments (as argparse), 3 the service is unreachable / not ready or went away (rerun to resume).
 """
 
 from __future__ import annotations
@@ -143,10 +143,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name}: {counts['run']} run, {counts['skipped']} already done, {counts['errors']} error(s)", file=sys.stderr)
     except (ServiceError, RunAborted) as exc:
         print(f"error: {exc}\nFinished trials are kept in {store.trials_path}; rerun the same command to resume.", file=sys.stderr)
-        return 2
+        return 3
     except (RunMismatch, ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 3
+        return 2
     finish(store, service, args.seed)
     return 0
 

@@ -52,7 +52,7 @@ def test_unreachable_service_is_a_clear_error(tmp_path):
 
     url = f"http://127.0.0.1:{free_port()}"
     res = evaluate("single", "--url", url, "--out", str(tmp_path / "out"), "--trials", "2", timeout=60)
-    assert res.returncode == 2, res.stderr
+    assert res.returncode == 3, res.stderr
     assert f"grasp service at {url} is unreachable" in res.stderr and "python -m service" in res.stderr
     assert not (tmp_path / "out" / "trials.jsonl").exists()
 
@@ -117,7 +117,7 @@ def test_tasks_results_report_and_resume(live_server, object_dirs, tmp_path):
     assert again[:4] == single and len(again) == 5
     # ... and a rerun with another seed into the same folder is refused instead of mixing runs.
     res = evaluate("single", *[c if c != "3" else "4" for c in common], "--objects", str(broken), "--scale", "1.0", "--trials", "5")
-    assert res.returncode == 3 and "other parameters" in res.stderr
+    assert res.returncode == 2 and "other parameters" in res.stderr
 
 
 @pytest.mark.slow

@@ -38,7 +38,7 @@ from model.gripper import DEFAULT_GRIPPER, GripperSpec, closing_region_mask, gri
 from .objects import ObjectModel, cache_dir, spec_key
 from .scene import object_pose_matrix
 
-LABELLER_VERSION = 3
+LABELLER_VERSION = 4  # part of every cache key: bump whenever labels would change
 
 
 @dataclass(frozen=True)
@@ -257,11 +257,11 @@ def label_object(model: ObjectModel, pose: np.ndarray | None = None, params: Lab
     else:
         table_z = None
     goods, bads, n_cand, n_good, n_bad = [], [], 0, 0, 0
-    for r in range(params.max_rounds):
-        # Every other round, and every round once there are enough bad grasps, tilts less: those
-        # candidates are mostly antipodal (only what is sampled changes; the test stays the same).
-        wide = n_bad < params.max_bad and r % 2 == 0
-        tilt = params.max_tilt_deg if wide else np.rad2deg(np.arctan(params.mu))
+    for _ in range(params.max_rounds):
+        # Once there are enough bad grasps, tilt less: the candidates are then mostly antipodal
+        # (only what is sampled changes; the test stays the same). Not earlier: bad labels from
+        # little-tilted candidates are mostly edge artefacts that physics holds (32% vs 27%).
+        tilt = params.max_tilt_deg if n_bad < params.max_bad else np.rad2deg(np.arctan(params.mu))
         g = _candidates(pts, nrm, rng, params, gripper, table_z, tilt)
         n_cand += params.n_anchors * params.n_approach
         # A coarse pass on a random subset of the points (the sample is in random order) drops

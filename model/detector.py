@@ -24,13 +24,16 @@ from .c2f import decode_volume
 from .checkpoint import load_checkpoint
 from .data import resample_indices
 from .geometry import Grasps
-from .gripper import GripperSpec, points_in_grasp_frames
+from .gripper import GripperSpec, required_opening
 from .network import GDN
 from .nms import grasp_nms
 
 DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "default"
-# Opening beyond the widest point found between the fingers: room for sensing noise.
+# Opening beyond the widest point found between the fingers, per side: room for sensing noise.
 WIDTH_MARGIN = 0.005
+# With max_opening, widths are measured on at most this many best-scored candidates: it bounds
+# the latency (widths cost O(candidates × points)) when few grasps fit a narrow opening.
+MAX_OPENING_SEARCH = 4096
 
 
 @dataclass
@@ -52,19 +55,6 @@ def rotation_to_z(up) -> np.ndarray:
     v = np.array([u[1], -u[0], 0.0])  # u × z
     vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
     return np.eye(3) + vx + vx @ vx / (1 + c)
-
-
-def grasp_widths(points: np.ndarray, grasps: Grasps, gripper: GripperSpec, chunk: int = 256) -> np.ndarray:
-    """Opening each grasp needs: the widest point in its closing region (at full opening) plus a
-    margin, capped at the gripper's maximum; the maximum when the region is empty."""
-    lo, hi = gripper.closing_box()
-    out = np.full(len(grasps), gripper.max_opening)
-    for s in range(0, len(grasps), chunk):
-        local = points_in_grasp_frames(points, grasps[s : s + chunk])
-        inside = np.all((local >= lo) & (local <= hi), axis=-1)
-        half = np.where(inside, np.abs(local[..., 1]), -np.inf).max(axis=1)
-        out[s : s + chunk] = np.where(np.isfinite(half), np.minimum(2 * half + 2 * WIDTH_MARGIN, gripper.max_opening), gripper.max_opening)
-    return out
 
 
 class Detector:
@@ -156,14 +146,17 @@ class Detector:
         """
         if max_opening is None:
             kept = grasp_nms(cand, nms_distance, nms_angle_deg, max_keep=top_k)
-            kept.width = grasp_widths(points, kept, self.gripper)
+            kept.width = required_opening(points, kept, self.gripper, WIDTH_MARGIN)
             return kept
-        ranked = cand.sorted_by_score()
-        size = 16 * top_k
+        ranked = cand.sorted_by_score()[:MAX_OPENING_SEARCH]
+        ranked.width = np.full(len(ranked), np.nan)
+        done, size = 0, 16 * top_k
         while True:
+            size = min(size, len(ranked))
+            ranked.width[done:size] = required_opening(points, ranked[done:size], self.gripper, WIDTH_MARGIN)
+            done = size
             prefix = ranked[:size]
-            prefix.width = grasp_widths(points, prefix, self.gripper)
             kept = grasp_nms(prefix[prefix.width <= max_opening], nms_distance, nms_angle_deg, max_keep=top_k)
-            if len(kept) >= top_k or size >= len(ranked):
+            if len(kept) >= top_k or size == len(ranked):
                 return kept
             size *= 4

@@ -100,3 +100,15 @@ def gripper_collides(
             hit |= _in_box(local, lo, hi)
         out[s] = hit.any(axis=1)
     return out
+
+
+def required_opening(points: np.ndarray, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, margin: float = 0.0) -> np.ndarray:
+    """(M,) opening each grasp needs: twice the widest |y| of the points in its closing region
+    (at full opening) plus `margin` per side, capped at the maximum; the maximum when empty."""
+    lower, upper = gripper.closing_box()
+    out = np.full(len(grasps), gripper.max_opening)
+    for s in _chunks(len(grasps), len(points)):
+        local = points_in_grasp_frames(points, grasps[s])
+        half = np.where(_in_box(local, lower, upper), np.abs(local[..., 1]), -np.inf).max(axis=1, initial=-np.inf)
+        out[s] = np.where(np.isfinite(half), np.minimum(2 * (half + margin), gripper.max_opening), gripper.max_opening)
+    return out

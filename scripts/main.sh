@@ -7,7 +7,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-OUT=${OUT:-runs/main}
+OUT=${OUT:-runs/demo}
 SEED=${SEED:-0}
 TRIALS=${TRIALS:-24}
 SCENES=${SCENES:-2}

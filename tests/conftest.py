@@ -22,6 +22,7 @@ stops the process with SIGTERM (uvicorn's graceful shutdown), killing it only if
 from __future__ import annotations
 
 import contextlib
+import re
 import os
 import signal
 import socket
@@ -55,6 +56,16 @@ class LiveServer:
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
+
+    def wait_for_log(self, pattern: str, timeout: float = 10.0) -> re.Match | None:
+        """The first match of `pattern` in the log, waiting for it: access lines are written after
+        the response has gone out, so a client can read its answer before the line exists."""
+        deadline = time.monotonic() + timeout
+        while True:
+            match = re.search(pattern, self.log())
+            if match or time.monotonic() > deadline:
+                return match
+            time.sleep(0.05)
 
     def stop(self, timeout: float = 30.0) -> int:
         """SIGTERM, then wait; returns the exit code (killed if it does not exit in time)."""

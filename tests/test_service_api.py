@@ -201,8 +201,8 @@ def test_request_id_is_echoed_or_made_and_logged(http, live_server):
     assert re.fullmatch(r"[0-9a-f]{32}", unsafe)
     bad = http.post("/detect", content=b"{", headers={"content-type": "application/json", "X-Request-ID": "bad-body-1"})
     assert bad.headers["x-request-id"] == bad.json()["request_id"] == "bad-body-1"
-    assert re.search(r"\[robot-7:cycle-42\] GET /v2/models/gdn 200", live_server.log())
-    assert re.search(r"\[bad-body-1\] POST /detect 400", live_server.log())
+    assert live_server.wait_for_log(r"\[robot-7:cycle-42\] GET /v2/models/gdn 200")
+    assert live_server.wait_for_log(r"\[bad-body-1\] POST /detect 400")
 
 
 def test_openapi_json_is_in_sync_and_states_the_frame(http):

@@ -113,6 +113,15 @@ def finish(store: ResultsStore, service: dict, seed) -> dict:
     return summary
 
 
+def card_ap(card: dict, args) -> dict | None:
+    """The card's AP at the report's reference setting: its full validation table when it has one,
+    else the last validation during training (fewer clouds)."""
+    views, points = getattr(args, "ref_views", 5), getattr(args, "ref_points", 2048)
+    rows = [*card.get("evaluation", {}).get("views", []), *card.get("evaluation", {}).get("points", [])]
+    match = [r for r in rows if r.get("views") == views and r.get("points") == points]
+    return match[0] if match else card.get("val")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -132,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         card = info.get("model_card", {})
         # The card's AP was measured in process by the trainer: the report sets it beside ours.
         service = {"url": args.url, "model": card.get("name") or info.get("name"), "checkpoint_hash": info.get("checkpoint_hash"),
-                   "preliminary": card.get("preliminary"), "card_val": card.get("val")}
+                   "preliminary": card.get("preliminary"), "card_val": card_ap(card, args)}
         for name in tasks:
             task = importlib.import_module(TASKS[name])
             params = {**task.params(args), "seed": args.seed, "checkpoint_hash": service["checkpoint_hash"]}

@@ -174,7 +174,7 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
                      [f"AP_E ({where})", _pct(a["overall"]["ap_e"]), "—", _pct(card.get("ap_e")) + on_card]]
     if headline:
         doc.heading("Headline")
-        doc.table(["figure", "this run", "the paper (its own sim and objects)", "model card (in process)"], [row + [""] * (4 - len(row)) for row in headline])
+        doc.table(["figure", "this run", "the paper (its own sim and objects)", "model card (in process, validation)"], [row + [""] * (4 - len(row)) for row in headline])
 
     if "single" in summary:
         s = summary["single"]

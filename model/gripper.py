@@ -60,17 +60,26 @@ class GripperSpec:
 DEFAULT_GRIPPER = GripperSpec()
 
 
-def points_in_grasp_frames(points: np.ndarray, grasps: Grasps) -> np.ndarray:
-    """(N, 3) world points -> (M, N, 3) coordinates in each grasp's frame: Rᵀ (p − t)."""
+def grasp_frame_coordinates(points: np.ndarray, grasps: Grasps) -> np.ndarray:
+    """(3, M, N): the x, y and z of each of N world points in each of M grasp frames, Rᵀ (p − t).
+    One matrix product (the grasp axes stacked as rows), so large batches stay fast."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    return np.einsum("nk,mkj->mnj", points, grasps.rotation) - np.einsum("mk,mkj->mj", grasps.position, grasps.rotation)[:, None, :]
+    axes = grasps.rotation.transpose(2, 0, 1)  # (3, M, 3): axis k of grasp m
+    offset = np.einsum("kmj,mj->km", axes, grasps.position)
+    coords = (axes.reshape(-1, 3) @ points.T).reshape(3, len(grasps), len(points))
+    return coords - offset[..., None]
 
 
-def _in_box(local: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
-    return np.all((local >= lower) & (local <= upper), axis=-1)
+def _in_box(coords: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """(M, N) bool from (3, M, N) coordinates, one axis at a time (cheaper than a stacked test)."""
+    inside = (coords[0] >= lower[0]) & (coords[0] <= upper[0])
+    for k in (1, 2):
+        inside &= coords[k] >= lower[k]
+        inside &= coords[k] <= upper[k]
+    return inside
 
 
-def _chunks(m: int, n: int, budget: int = 4_000_000):
+def _chunks(m: int, n: int, budget: int = 1_000_000):
     step = max(1, budget // max(n, 1))
     for start in range(0, m, step):
         yield slice(start, min(m, start + step))
@@ -81,7 +90,7 @@ def closing_region_mask(points: np.ndarray, grasps: Grasps, gripper: GripperSpec
     lower, upper = gripper.closing_box(opening)
     out = np.zeros((len(grasps), len(points)), dtype=bool)
     for s in _chunks(len(grasps), len(points)):
-        out[s] = _in_box(points_in_grasp_frames(points, grasps[s]), lower, upper)
+        out[s] = _in_box(grasp_frame_coordinates(points, grasps[s]), lower, upper)
     return out
 
 
@@ -94,10 +103,10 @@ def gripper_collides(
     if len(points) == 0:
         return out
     for s in _chunks(len(grasps), len(points)):
-        local = points_in_grasp_frames(points, grasps[s])
-        hit = np.zeros(local.shape[:2], dtype=bool)
-        for lo, hi in boxes:
-            hit |= _in_box(local, lo, hi)
+        coords = grasp_frame_coordinates(points, grasps[s])
+        hit = _in_box(coords, *boxes[0])
+        for lo, hi in boxes[1:]:
+            hit |= _in_box(coords, lo, hi)
         out[s] = hit.any(axis=1)
     return out
 
@@ -108,7 +117,7 @@ def required_opening(points: np.ndarray, grasps: Grasps, gripper: GripperSpec = 
     lower, upper = gripper.closing_box()
     out = np.full(len(grasps), gripper.max_opening)
     for s in _chunks(len(grasps), len(points)):
-        local = points_in_grasp_frames(points, grasps[s])
-        half = np.where(_in_box(local, lower, upper), np.abs(local[..., 1]), -np.inf).max(axis=1, initial=-np.inf)
+        coords = grasp_frame_coordinates(points, grasps[s])
+        half = np.where(_in_box(coords, lower, upper), np.abs(coords[1]), -np.inf).max(axis=1, initial=-np.inf)
         out[s] = np.where(np.isfinite(half), np.minimum(2 * (half + margin), gripper.max_opening), gripper.max_opening)
     return out

@@ -65,7 +65,7 @@ class LabelParams:
     target_good: int = 500  # stop sampling once this many good grasps are found
     max_bad: int = 300  # keep at most this many bad ones (seeded subsample)
     batch: int = 250  # hands per full check
-    max_rounds: int = 6
+    max_rounds: int = 20  # enough for 500 good on nearly every random_urdfs object (~2 s each)
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -102,7 +102,7 @@ def _hand_corners(grasps: Grasps, gripper: GripperSpec) -> np.ndarray:
         for mask in np.ndindex(2, 2, 2):
             corners.append(np.where(np.array(mask, dtype=bool), hi, lo))
     local = np.array(corners)  # (24, 3)
-    return np.einsum("mij,kj->mki", grasps.rotation, local) + grasps.position[:, None, :]
+    return local @ grasps.rotation.transpose(0, 2, 1) + grasps.position[:, None, :]
 
 
 def _candidates(points, normals, rng, params: LabelParams, gripper: GripperSpec, table_z: float | None, max_tilt_deg: float) -> Grasps:

@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 
-.PHONY: run test setup setup-dev serve openapi bench clean
+.PHONY: run test setup setup-dev serve openapi bench clean dataset train evaluate ablation
 
 run: setup
 	PY=$(PY) bash scripts/main.sh
@@ -21,6 +21,22 @@ $(VENV)/.stamp-%: pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[$*]"
 	touch $@
+
+# The full dataset and the model (README "Rebuilding"); every one of them resumes when rerun.
+DATA ?= datasets/random_urdfs_full
+dataset: setup
+	OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0
+
+train: setup-dev
+	OMP_NUM_THREADS=1 $(PY) -m model.train --data $(DATA) --out runs/main --init model/checkpoints/default \
+		--max-minutes 80 --epochs 10000 --samples-per-epoch 256 --batch-size 8 --lr 5e-4 --val-max 24 --threads 1 --seed 0
+
+evaluate: setup-dev
+	$(PY) -m model.evaluate --checkpoint model/checkpoints/default --data $(DATA) --write
+
+ablation: setup-dev
+	OMP_NUM_THREADS=1 $(PY) -m model.ablation --data $(DATA) --out runs/ablation --epochs 5 --samples-per-epoch 800 \
+		--parallel 1 --card model/checkpoints/default
 
 serve: setup
 	$(PY) -m service

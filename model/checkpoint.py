@@ -110,7 +110,10 @@ def load_train_state(directory, optimizer: torch.optim.Optimizer) -> dict | None
 # --------------------------------------------------------------------------- model card
 
 
-def _table(rows: list[dict], columns: list[str]) -> str:
+ABLATION_COLUMNS = ["variant", "ap_h", "ap_e", "steps", "samples_seen", "wall_time_s", "switches", "failed"]
+
+
+def markdown_table(rows: list[dict], columns: list[str]) -> str:
     def fmt(v):
         return f"{v:.3f}" if isinstance(v, float) else str(v)
 
@@ -138,6 +141,11 @@ def render_card(card: dict) -> str:
         f"- weights sha256: `{card.get('weights_sha256', '')}`",
         "",
     ]
+    init = card.get("init")
+    if init:
+        out += [f"Initialised from `{init.get('checkpoint')}` ({init.get('name')}, weights sha256 `{str(init.get('weights_sha256'))[:12]}`, "
+                f"{init.get('steps')} steps, {init.get('wall_time_s') or 0:.0f} s; its command: `{init.get('command')}`); "
+                "the figures above count this run only.", ""]
     sessions = card.get("sessions", [])
     if len(sessions) > 1:
         out += [f"Trained in {len(sessions)} resumed sessions:", ""]
@@ -161,13 +169,13 @@ def render_card(card: dict) -> str:
                 f"AP_H {v.get('ap_h', 0):.3f}, AP_E {v.get('ap_e', 0):.3f} on {v.get('clouds')} clouds (epoch {v.get('epoch')})", ""]
     ev = card.get("evaluation")
     if ev:
-        out += ["## Validation AP by number of views (2048 points)", "", _table(ev.get("views", []), ["views", "points", "ap_h", "ap_e", "clouds"]), ""]
-        out += ["## Validation AP by number of points (5 views)", "", _table(ev.get("points", []), ["views", "points", "ap_h", "ap_e", "clouds"]), ""]
+        out += ["## Validation AP by number of views (2048 points)", "", markdown_table(ev.get("views", []), ["views", "points", "ap_h", "ap_e", "clouds"]), ""]
+        out += ["## Validation AP by number of points (5 views)", "", markdown_table(ev.get("points", []), ["views", "points", "ap_h", "ap_e", "clouds"]), ""]
         if ev.get("note"):
             out += [ev["note"], ""]
     ab = card.get("ablation")
     if ab:
-        out += ["## Ablation (5 views, 2048 points)", "", _table(ab.get("rows", []), ["variant", "ap_h", "ap_e", "steps", "wall_time_s", "command"]), ""]
+        out += ["## Ablation (5 views, 2048 points)", "", markdown_table(ab.get("rows", []), ABLATION_COLUMNS), ""]
         if ab.get("note"):
             out += [ab["note"], ""]
     return "\n".join(out) + "\n"

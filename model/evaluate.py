@@ -1,11 +1,11 @@
 """Validation AP of checkpoints: the model card's tables (the shape of the paper's Tables 3-5).
 
-    python -m model.evaluate --checkpoint model/checkpoints/default --data datasets/random_urdfs \
-        [--ablation "no C2F=runs/no_c2f/last" ...] [--write]
+    python -m model.evaluate --checkpoint model/checkpoints/default --data datasets/random_urdfs [--write]
 
 AP_H / AP_E (model.metrics) over the validation objects' fixed clouds (model.data.validation_cloud)
 through the Detector, top 10 after NMS: at 1, 5 and 20 views (2048 points) and at 2048, 1024, 512
-and 256 points (5 views). --write stores the tables in the checkpoint's model card.
+and 256 points (5 views). --write stores the tables in the checkpoint's model card. The ablation
+table (variants trained with one budget) is model.ablation's.
 """
 
 from __future__ import annotations
@@ -59,8 +59,6 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--data", required=True)
     p.add_argument("--max-objects", type=int, default=0, help="at most this many validation objects (0: all)")
-    p.add_argument("--ablation", action="append", default=[], metavar="NAME=DIR", help="checkpoints for the ablation table")
-    p.add_argument("--ablation-note", default="")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--write", action="store_true", help="store the results in the checkpoint's model card")
     args = p.parse_args(argv)
@@ -73,20 +71,9 @@ def main(argv=None) -> int:
                       f"{dataset.manifest_sha256[:12]}), one fixed cloud each; command: "
                       f"`{shlex.join(['python', '-m', 'model.evaluate', *(sys.argv[1:] if argv is None else argv)])}`")
     result["wall_time_s"] = time.time() - t0
-    rows = []
-    for spec in args.ablation:
-        name, _, path = spec.partition("=")
-        if not path:
-            raise ValueError(f"--ablation takes NAME=DIR, got {spec!r}")
-        m, g, c, _ = load_checkpoint(path)
-        r = validate(m, dataset, 5, 2048, args.max_objects, gripper=g)
-        rows.append({"variant": name, "ap_h": r["ap_h"], "ap_e": r["ap_e"], "steps": c.get("steps"),
-                     "wall_time_s": round(float(c.get("wall_time_s", 0.0))), "command": c.get("command", "")})
-    print(json.dumps({"evaluation": result, "ablation": rows}, indent=2))
+    print(json.dumps({"evaluation": result}, indent=2))
     if args.write:
         card["evaluation"] = result
-        if rows:
-            card["ablation"] = {"rows": rows, "note": args.ablation_note}
         write_card(args.checkpoint, card)
     return 0
 

@@ -116,6 +116,8 @@ def max_over_neighbours(features: torch.Tensor, index: torch.Tensor) -> torch.Te
     The arg-max is found without autograd and the winners are gathered per channel, so the
     backward pass scatters B·Q·C gradients instead of B·Q·k·C (the max routes them to one j).
     """
+    if not (torch.is_grad_enabled() and features.requires_grad):
+        return gather(features, index).amax(dim=2)  # inference: no winners to remember
     with torch.no_grad():
         arg = gather(features, index).max(dim=2).indices  # (B, Q, C) position within k
         winner = index.gather(2, arg)  # (B, Q, C) source index per channel

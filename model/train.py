@@ -69,6 +69,8 @@ def parse_args(argv=None):
                    help="torch CPU threads per process (1 by default: on the shared 2-core machine 2 threads ran 4x slower, OpenMP waits on descheduled threads)")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast on CPU for the forward pass")
     p.add_argument("--fresh", action="store_true", help="ignore OUT/last and start over")
+    p.add_argument("--init", default=None, metavar="CHECKPOINT",
+                   help="start from these weights (same network config; new optimizer and LR schedule); ignored when resuming")
     p.add_argument("--name", default="", help="model name in the card (default: the config name)")
     p.add_argument("--preliminary", action="store_true", help="mark the card as preliminary")
     p.add_argument("--no-progress", action="store_true")
@@ -118,6 +120,13 @@ def main(argv=None) -> int:
         counters = load_train_state(last, optimizer)
         if rank == 0:
             print(f"resuming from {last} at epoch {counters['epoch']}, step {counters['step']}", file=sys.stderr)
+    elif args.init:
+        loaded, _, init_card, init_sha = load_checkpoint(args.init)
+        if loaded.config != config:
+            raise ValueError(f"--init {args.init}: its network config differs from --config {args.config} with these switches")
+        model.load_state_dict(loaded.state_dict())
+        counters["init"] = {"checkpoint": str(args.init), "weights_sha256": init_sha, "name": init_card.get("name"),
+                            "steps": init_card.get("steps"), "wall_time_s": init_card.get("wall_time_s"), "command": init_card.get("command")}
     model.train()
     net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
 
@@ -150,7 +159,7 @@ def main(argv=None) -> int:
             "input": "gravity-aligned (z up), centred on the mean of the resampled cloud; the Detector does both",
             "steps": counters["step"], "epochs": counters["epoch"], "samples_seen": counters["samples"],
             "wall_time_s": counters["wall_time_s"], "threads": args.threads, "world_size": world, "bf16": args.bf16,
-            "val": val, "best_val": best, "sessions": counters["sessions"],
+            "val": val, "best_val": best, "sessions": counters["sessions"], "init": counters.get("init"),
         }
 
     stop = False

@@ -108,3 +108,15 @@ def test_checkpoint_round_trip(tmp_path, detector):
 def test_load_rejects_a_folder_without_weights(tmp_path):
     with pytest.raises(ValueError, match="model.safetensors"):
         Detector.load(tmp_path)
+
+
+def test_inference_max_equals_the_training_path():
+    # Inference takes the plain max over neighbours; training gathers the winners so the backward
+    # stays small. Both must give the same network output.
+    torch.manual_seed(0)
+    model = GDN(named_config("tiny")).eval()
+    x = torch.randn(2, 256, 3) * 0.05
+    with torch.no_grad():
+        fast = model(x)
+    slow = model(x.clone().requires_grad_(True))
+    assert torch.allclose(fast, slow, atol=1e-6)

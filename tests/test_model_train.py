@@ -97,3 +97,42 @@ def test_two_process_ddp_run_completes(dataset_dir, tmp_path):
     assert record["step"] == 1
     _, _, card, _ = load_checkpoint(out / "last")
     assert card["world_size"] == 2 and card["samples_seen"] == 8 and card["command"].startswith("torchrun")
+
+
+def test_init_starts_from_given_weights_and_says_so(dataset_dir, tmp_path):
+    first = tmp_path / "first"
+    assert train.main(["--data", str(dataset_dir), "--out", str(first), "--epochs", "1", *TINY]) == 0
+    start, _, _, start_sha = load_checkpoint(first / "last")
+    out = tmp_path / "tuned"
+    # lr 0: the weights stay what --init gave, so any difference would come from a fresh init.
+    assert train.main(["--data", str(dataset_dir), "--out", str(out), "--epochs", "1", "--init", str(first / "last"), "--lr", "0", *TINY]) == 0
+    tuned, _, card, _ = load_checkpoint(out / "last")
+    for (name, a), b in zip(start.state_dict().items(), tuned.state_dict().values()):
+        if "running" not in name and "num_batches" not in name:  # batch-norm statistics still move at lr 0
+            assert torch.equal(a, b), name
+    assert card["init"]["weights_sha256"] == start_sha and card["steps"] == 2
+    with pytest.raises(ValueError, match="network config differs"):
+        train.main(["--data", str(dataset_dir), "--out", str(tmp_path / "bad"), "--epochs", "1", "--init", str(first / "last"), "--no-c2f", *TINY])
+
+
+def test_ablation_trains_each_variant_with_one_budget_and_records_failures(dataset_dir, tmp_path):
+    from model import ablation
+
+    out = tmp_path / "abl"
+    common = ["--data", str(dataset_dir), "--out", str(out), "--config", "tiny", "--epochs", "1", "--samples-per-epoch", "8",
+              "--batch-size", "4", "--val-max", "2", "--table-max", "1"]
+    assert ablation.main([*common, "--variants", "c2f_cos,no_c2f", "--parallel", "2"]) == 0
+    table = json.loads((out / "ablation.json").read_text())
+    rows = {r["switches"]: r for r in table["rows"]}
+    assert set(rows) == {"(none)", "--no-c2f"}
+    assert all(r["steps"] == 2 and r["samples_seen"] == 8 and 0 <= r["ap_h"] <= 1 and r["clouds"] == 1 for r in rows.values())
+    assert load_checkpoint(out / "no_c2f" / "last")[0].config.c2f is False
+    # A variant that cannot train (here: its folder holds another variant's run) is recorded as
+    # failed; the finished ones are kept, not retrained.
+    import shutil
+    shutil.copytree(out / "c2f_cos", out / "no_cos_roll")
+    assert ablation.main([*common, "--variants", "c2f_cos,no_cos_roll"]) == 1
+    rows = {r["switches"]: r for r in json.loads((out / "ablation.json").read_text())["rows"]}
+    assert "failed" in rows["--no-cos-roll"] and "train.log" in rows["--no-cos-roll"]["failed"]
+    assert rows["(none)"]["steps"] == 2 and "failed" not in rows["(none)"]
+    assert "different network config" in (out / "no_cos_roll" / "train.log").read_text()

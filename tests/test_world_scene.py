@@ -134,3 +134,17 @@ def test_concave_mesh_is_decomposed_so_its_hole_stays_open(tmp_path, monkeypatch
     z = p.getBasePositionAndOrientation(ball, physicsClientId=sc.client)[0][2]
     sc.close()
     assert z < 0.012, "the ball fell through the hole onto the table"
+
+
+def test_a_broken_urdf_in_a_folder_fails_only_its_own_object(tmp_path):
+    import trimesh
+
+    trimesh.creation.box([0.04, 0.04, 0.04]).export(tmp_path / "cube.obj")
+    (tmp_path / "cube.urdf").write_text('<robot name="cube"><link name="l"><collision><geometry>'
+                                        '<mesh filename="cube.obj"/></geometry></collision></link></robot>')
+    (tmp_path / "broken.urdf").write_text("<robot><link")  # truncated XML
+    specs = {s.name: s for s in objects.folder_objects(tmp_path)}
+    assert set(specs) == {"cube", "broken"}
+    assert np.allclose(objects.load_object(specs["cube"]).mesh.extents, 0.04)
+    with pytest.raises(objects.BrokenMeshError, match="broken.urdf: unreadable URDF"):
+        objects.load_object(specs["broken"])

@@ -54,9 +54,13 @@ class ObjectSpec:
     scale: float  # metres per mesh unit
     mass: float = 0.1  # kg
     friction: float = physics.OBJECT_FRICTION
+    broken: str = ""  # why this object cannot load (found while listing a folder); load_object raises it
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if not d["broken"]:
+            del d["broken"]  # a sound spec's key (spec_key) stays what it was before this field existed
+        return d
 
 
 # --------------------------------------------------------------------------- object sets
@@ -100,14 +104,20 @@ def folder_objects(folder: str | os.PathLike, scale: float | None = None, mass: 
     """Every URDF, OBJ and STL file in a folder (recursively), sorted by path.
 
     OBJ/STL files need `scale` (metres per mesh unit, e.g. 0.001 for millimetres); a mesh that a
-    URDF in the same folder already names is taken once, through its URDF.
+    URDF in the same folder already names is taken once, through its URDF. A URDF that cannot be
+    read is listed too, marked `broken`, so that one bad file fails its own object, not the set.
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"object folder {folder} does not exist")
     specs, by_urdf = [], set()
     for urdf in sorted(folder.rglob("*.urdf")):
-        spec = spec_from_urdf(urdf, name=str(urdf.relative_to(folder).with_suffix("")).replace(os.sep, "_"))
+        name = str(urdf.relative_to(folder).with_suffix("")).replace(os.sep, "_")
+        try:
+            spec = spec_from_urdf(urdf, name=name)
+        except BrokenMeshError as e:
+            specs.append(ObjectSpec(name, str(urdf), 1.0, broken=str(e)))
+            continue
         specs.append(spec)
         by_urdf.add(Path(spec.mesh_path).resolve())
     meshes = [m for m in sorted(folder.rglob("*")) if m.suffix.lower() in MESH_SUFFIXES and m.resolve() not in by_urdf]
@@ -214,6 +224,8 @@ def _hull_equations(vertices: np.ndarray) -> np.ndarray:
 
 def load_object(spec: ObjectSpec) -> ObjectModel:
     """Loads, checks, recentres and decomposes a mesh (pieces cached); raises BrokenMeshError."""
+    if spec.broken:
+        raise BrokenMeshError(spec.broken)
     path = Path(spec.mesh_path)
     if not path.is_file():
         raise BrokenMeshError(f"{spec.name}: mesh file {path} does not exist")

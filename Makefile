@@ -35,7 +35,7 @@ evaluate: setup-dev
 	$(PY) -m model.evaluate --checkpoint model/checkpoints/default --data $(DATA) --write
 
 ablation: setup-dev
-	OMP_NUM_THREADS=1 $(PY) -m model.ablation --data $(DATA) --out runs/ablation --epochs 5 --samples-per-epoch 800 \
+	OMP_NUM_THREADS=1 $(PY) -m model.ablation --data $(DATA) --out runs/ablation --epochs 10 --samples-per-epoch 800 \
 		--parallel 1 --card model/checkpoints/default
 
 serve: setup

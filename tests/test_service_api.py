@@ -119,7 +119,8 @@ def test_workspace_crop(http):
 
 
 def test_collision_check_drops_exactly_the_colliding_grasps(http):
-    top_k = 5
+    # 20, not fewer: a good model's first few grasps are all free, and the test needs some to hit.
+    top_k = 20
     checked = as_grasps(detect(http, top_k=top_k, collision_check=True))
     # The service asks the detector for 4 × top_k candidates and keeps the first non-colliding ones.
     candidates = as_grasps(detect(http, top_k=4 * top_k))

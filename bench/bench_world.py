@@ -2,7 +2,7 @@
 projected full-build time, label counts, dataset size and the physics validation of labels.
 
     .venv/bin/python bench/bench_world.py                       # 5 val objects, 10 labels/class each
-    .venv/bin/python bench/bench_world.py --objects 10 --per-class 20 --dataset datasets/random_urdfs
+    .venv/bin/python bench/bench_world.py --objects 10 --per-class 20 --dataset datasets/random_urdfs_full
 
 Times are CPU-bound, single-threaded, measured with a fresh label cache; the projection assumes
 the 2 workers each have a core of their own. Never pass/fail on time.

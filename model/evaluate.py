@@ -1,6 +1,6 @@
 """Validation AP of checkpoints: the model card's tables (the shape of the paper's Tables 3-5).
 
-    python -m model.evaluate --checkpoint model/checkpoints/default --data datasets/random_urdfs [--write]
+    python -m model.evaluate --checkpoint model/checkpoints/default --data datasets/random_urdfs_full [--write]
 
 AP_H / AP_E (model.metrics) over the validation objects' fixed clouds (model.data.validation_cloud)
 through the Detector, top 10 after NMS: at 1, 5 and 20 views (2048 points) and at 2048, 1024, 512

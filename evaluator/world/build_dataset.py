@@ -1,6 +1,6 @@
 """The dataset builder: labelled grasps and rendered views per object, in the docs/contracts.md format.
 
-    python -m evaluator.world.build_dataset --out datasets/random_urdfs --split all --workers 2
+    python -m evaluator.world.build_dataset --out datasets/random_urdfs_full --split all --workers 2   (= make dataset)
     python -m evaluator.world.build_dataset --out DIR --objects my_meshes/ --scale 0.001 --split all
 
 Per object (seeded by --seed and the object's name, so any subset gives the same files):

@@ -1,8 +1,8 @@
 """The ablation table (the paper's Table 5 and Appendix B): each variant trained with one budget.
 
-    python -m model.ablation --data datasets/random_urdfs_v4full --out runs/ablation \
-        --epochs 8 --samples-per-epoch 640 [--variants c2f_cos,no_c2f] [--parallel 2] \
-        [--card model/checkpoints/default]
+    python -m model.ablation --data datasets/random_urdfs_full --out runs/ablation \
+        [--epochs 10 --samples-per-epoch 800] [--variants c2f_cos,no_c2f] [--parallel 2] \
+        [--card model/checkpoints/default]            (= make ablation)
 
 Every variant is `python -m model.train` with the same data, seed, schedule and budget and only
 its switch changed. The budget is samples seen (epochs x samples per epoch), not minutes, so a
@@ -45,8 +45,8 @@ def parse_args(argv=None):
     p.add_argument("--out", required=True, help="one sub-folder per variant")
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
     p.add_argument("--config", default="default")
-    p.add_argument("--epochs", type=int, default=8)
-    p.add_argument("--samples-per-epoch", type=int, default=640)
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--samples-per-epoch", type=int, default=800)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from model.geometry import Grasps, rotation_from_approach_closing
-from model.gripper import DEFAULT_GRIPPER, GripperSpec, closing_region_mask, gripper_collides
+from model.gripper import DEFAULT_GRIPPER, GripperSpec, closing_region_mask, grasp_frame_coordinates, gripper_collides
 
 from .objects import ObjectModel, cache_dir, spec_key
 from .scene import object_pose_matrix
@@ -141,16 +141,6 @@ def _candidates(points, normals, rng, params: LabelParams, gripper: GripperSpec,
     return g
 
 
-def _local_axis(points: np.ndarray, grasps: Grasps, axes: np.ndarray) -> np.ndarray:
-    """(N, M) coordinate of each point along each grasp's given axis (one unit vector per grasp)."""
-    return points @ axes.T - np.sum(grasps.position * axes, axis=1)
-
-
-def _local_y(points: np.ndarray, grasps: Grasps) -> np.ndarray:
-    """(N, M) coordinate of each point along each grasp's closing axis."""
-    return _local_axis(points, grasps, grasps.closing)
-
-
 def _extremes(mask: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(mask, y, -np.inf).max(1), np.where(mask, y, np.inf).min(1)
 
@@ -171,7 +161,7 @@ def _recentre(points: np.ndarray, g: Grasps, gripper: GripperSpec, min_enclosed:
     the hands that enclose enough points (g is changed) and their masks before the move."""
     mask = closing_region_mask(points, g, gripper)
     ok = mask.sum(1) >= min_enclosed
-    ymax, ymin = _extremes(mask, _local_y(points, g).T)
+    ymax, ymin = _extremes(mask, grasp_frame_coordinates(points, g)[1])
     shift = np.where(ok, (np.where(ok, ymax, 0) + np.where(ok, ymin, 0)) / 2, 0.0)
     g.position = g.position + g.closing * shift[:, None]
     return ok
@@ -212,7 +202,7 @@ def _label_batch(points, normals, g: Grasps, params: LabelParams, gripper: Gripp
     g = _feasible(points, g, params, gripper, table_z)
     # Contacts: the outermost enclosed points on each side and the patches behind them.
     mask = closing_region_mask(points, g, gripper)
-    y = _local_y(points, g).T
+    x, y, zc = grasp_frame_coordinates(points, g)  # (M, N) each: approach, closing, third axis
     ymax, ymin = _extremes(mask, y)
     left = mask & (y >= ymax[:, None] - params.patch)
     right = mask & (y <= ymin[:, None] + params.patch)
@@ -224,13 +214,11 @@ def _label_batch(points, normals, g: Grasps, params: LabelParams, gripper: Gripp
     worst = np.minimum(cos_l, cos_r)
     # Each finger must meet the object at least min_contact_depth in from its tip: a grasp held
     # by the fingertips alone pivots out under gravity (physics says so, see validate_labels).
-    x = _local_axis(points, g, g.approach).T
     reach = gripper.finger_depth / 2 - params.min_contact_depth
     deep = (np.where(left, x, np.inf).min(1) <= reach) & (np.where(right, x, np.inf).min(1) <= reach)
     good = (worst >= cos_cone) & deep
     # Bad: outside the wide cone, and one finger meets only an edge or a point (its patch spans
     # less than bad_max_patch): a pad pressing a real area of face still holds often (physics).
-    zc = _local_axis(points, g, g.rotation[:, :, 2]).T
 
     def span(side):
         return sum(np.where(side, c, -np.inf).max(1) - np.where(side, c, np.inf).min(1) for c in (x, zc))

@@ -79,6 +79,11 @@ class _Worker:
         self.spec, self.started = spec, time.monotonic()
         self.conn.send(spec)
 
+    def death_reason(self) -> str:
+        # The pipe can report EOF before the dead process is reaped; join so the exit code is known.
+        self.process.join(timeout=5)
+        return f"worker process died (exit code {self.process.exitcode}; simulator crash?)"
+
     def stop(self, kill: bool = False) -> None:
         if kill:
             self.process.kill()
@@ -154,9 +159,9 @@ def run_trials(
                     elif kind == "setup_error":
                         raise RunAborted(f"{task}: worker setup failed:\n{payload}")
                     else:
-                        replace = f"worker process died (exit code {w.process.exitcode}; simulator crash?)"
+                        replace = w.death_reason()
                 elif w.process.sentinel in ready and not w.process.is_alive():
-                    replace = f"worker process died (exit code {w.process.exitcode}; simulator crash?)"
+                    replace = w.death_reason()
                 elif w.spec is not None and time.monotonic() - w.started > timeout:
                     replace = f"timeout: trial took more than {timeout:.0f} s"
                 if replace:

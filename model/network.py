@@ -16,7 +16,7 @@ function h(f_i, f_j - f_i) reparameterised, so the per-point products are comput
 and only gathered per edge (k times cheaper than an MLP per edge); norm and activation are applied
 after the max, which is the same thing for a positive norm scale and again k times cheaper.
 The neighbour graph is in xyz (static), not in feature space: cheaper, and the paper's point
-levels are spatial. `extractor="pointnet"` drops the W_i f_i term: a PointNet++ set abstraction
+levels are spatial. On CPU it is found with scipy's k-d tree, elsewhere by dense distances. `extractor="pointnet"` drops the W_i f_i term: a PointNet++ set abstraction
 (shared MLP over neighbours' features and relative positions, max-pooled), the backbone ablation.
 """
 
@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import nn
 
 from .c2f import CHANNELS
@@ -95,12 +96,29 @@ def named_config(name: str, **overrides) -> NetConfig:
 
 
 def knn(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor:
-    """(B, Q, 3), (B, S, 3) -> (B, Q, k) indices of the k nearest source points (fp32, no grad)."""
-    with torch.no_grad(), torch.autocast("cpu", enabled=False):
+    """(B, Q, 3), (B, S, 3) -> (B, Q, k) indices of the k nearest source points (no grad)."""
+    k = min(k, source.shape[1])
+    if query.device.type == "cpu":
+        return _knn_kdtree(query, source, k)
+    return _knn_dense(query, source, k)
+
+
+def _knn_kdtree(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor:
+    # On CPU a k-d tree visits O(k log S) points per query; the dense distances and their top-k
+    # touch all S of them and were half of the forward pass.
+    q = query.detach().float().numpy()
+    s = source.detach().float().numpy()
+    workers = torch.get_num_threads()
+    index = [cKDTree(s_b).query(q_b, k=k, workers=workers)[1].reshape(len(q_b), k) for q_b, s_b in zip(q, s)]
+    return torch.from_numpy(np.stack(index).astype(np.int64, copy=False))
+
+
+def _knn_dense(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor:
+    with torch.no_grad(), torch.autocast(query.device.type, enabled=False):
         q, s = query.float(), source.float()
         # |q|² is constant along a row, so |s|² - 2 q·s ranks the neighbours: one fused op.
         d = torch.baddbmm((s * s).sum(-1)[:, None, :], q, s.transpose(1, 2), alpha=-2.0)
-        return d.topk(min(k, s.shape[1]), dim=-1, largest=False, sorted=False).indices
+        return d.topk(k, dim=-1, largest=False, sorted=False).indices
 
 
 def gather(features: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -205,14 +223,17 @@ class GDN(nn.Module):
 
 
 def count_macs(config: NetConfig) -> int:
-    """Multiply-adds of one forward pass (linear layers and kNN products; elementwise ops left out)."""
+    """Multiply-adds one forward pass performs: its linear layers (elementwise ops, the max and the
+    k-d tree neighbour search left out). The reparameterised EdgeConv applies its weights per point,
+    not per edge, so k does not appear."""
     levels = (config.num_points, *config.subsample[:-1])  # where each block runs
+    edge = config.extractor == "edgeconv"
     macs, c_in = 0, 3
-    for b, (widths, k) in enumerate(zip(config.widths, config.ks)):
+    for b, widths in enumerate(config.widths):
         n, n_src = levels[b], levels[max(b - 1, 0)]
-        macs += 3 * n * n_src + (3 * n * n if len(widths) > 1 else 0)  # kNN distance products
         for li, w in enumerate(widths):
-            macs += (n_src if li == 0 else n) * c_in * w + n * c_in * w + n * k * 3 * w
+            src = n_src if li == 0 else n
+            macs += src * c_in * w + (n * c_in * w if edge else 0) + (src + n) * 3 * w  # neighbour, centre, offsets
             c_in = w
     m = config.subsample[-1]
     c = 2 * c_in

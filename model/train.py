@@ -35,9 +35,9 @@ JUSTIFICATION = {
     "default": (
         "Config `default` (CPU-sized): Appendix D's levels (2048 -> 1024 -> 256 -> 64 points), k (20, 10, 10) "
         "and grid (24 x 25) unchanged; the second block at half (64-64-128) and the third at a quarter "
-        "(128-128-256) of the paper's widths, and a 256-256 head: 0.24 instead of 0.94 GMAC per cloud "
+        "(128-128-256) of the paper's widths, and a 256-256 head: 0.19 instead of 0.87 GMAC per cloud "
         "(model.network.count_macs) and 1.6 M instead of 4.4 M parameters, because this model gets a few hours "
-        "of one CPU thread (68 + 80 min for the shipped one) and more epochs buy more than width there; the `paper` "
+        "of CPU (the card's `init` chain says how many) and more epochs buy more than width there; the `paper` "
         "config is trainable with `--config paper`."
     ),
 }

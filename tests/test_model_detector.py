@@ -8,7 +8,7 @@ from model.checkpoint import load_checkpoint, save_checkpoint
 from model.detector import Detection, Detector, rotation_to_z
 from model.geometry import rotation_distance
 from model.gripper import DEFAULT_GRIPPER
-from model.network import GDN, named_config
+from model.network import GDN, _knn_dense, _knn_kdtree, knn, named_config
 
 
 @pytest.fixture(scope="module")
@@ -120,3 +120,15 @@ def test_inference_max_equals_the_training_path():
         fast = model(x)
     slow = model(x.clone().requires_grad_(True))
     assert torch.allclose(fast, slow, atol=1e-6)
+
+
+def test_kdtree_neighbours_are_the_dense_search_neighbours():
+    # CPU inference and training use the k-d tree, a GPU the dense distance top-k: the same sets.
+    gen = torch.Generator().manual_seed(3)
+    source = torch.rand(2, 500, 3, generator=gen) * 0.1
+    query = source[:, :120]
+    for k in (1, 10, 20, 600):  # 600 > S: every point is a neighbour
+        tree, dense = _knn_kdtree(query, source, min(k, 500)), _knn_dense(query, source, min(k, 500))
+        assert tree.shape == dense.shape == (2, 120, min(k, 500)) and tree.dtype == dense.dtype == torch.int64
+        assert torch.equal(tree.sort(-1).values, dense.sort(-1).values)
+    assert knn(query, source, 600).shape == (2, 120, 500)

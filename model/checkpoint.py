@@ -143,9 +143,12 @@ def render_card(card: dict) -> str:
     ]
     init = card.get("init")
     if init:
-        out += [f"Initialised from `{init.get('checkpoint')}` ({init.get('name')}, weights sha256 `{str(init.get('weights_sha256'))[:12]}`, "
-                f"{init.get('steps')} steps, {init.get('wall_time_s') or 0:.0f} s; its command: `{init.get('command')}`); "
-                "the figures above count this run only.", ""]
+        out += ["Initialised from (the figures above count this run only; newest first):", ""]
+        while init:
+            out.append(f"- `{init.get('checkpoint')}` ({init.get('name')}, weights sha256 `{str(init.get('weights_sha256'))[:12]}`, "
+                       f"{init.get('steps')} steps, {init.get('wall_time_s') or 0:.0f} s): `{init.get('command')}`")
+            init = init.get("init")
+        out.append("")
     sessions = card.get("sessions", [])
     if len(sessions) > 1:
         out += [f"Trained in {len(sessions)} resumed sessions:", ""]

@@ -126,7 +126,8 @@ def main(argv=None) -> int:
             raise ValueError(f"--init {args.init}: its network config differs from --config {args.config} with these switches")
         model.load_state_dict(loaded.state_dict())
         counters["init"] = {"checkpoint": str(args.init), "weights_sha256": init_sha, "name": init_card.get("name"),
-                            "steps": init_card.get("steps"), "wall_time_s": init_card.get("wall_time_s"), "command": init_card.get("command")}
+                            "steps": init_card.get("steps"), "wall_time_s": init_card.get("wall_time_s"), "command": init_card.get("command"),
+                            "init": init_card.get("init")}  # the whole lineage of fine-tunes
     model.train()
     net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
 

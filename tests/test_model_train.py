@@ -111,6 +111,13 @@ def test_init_starts_from_given_weights_and_says_so(dataset_dir, tmp_path):
         if "running" not in name and "num_batches" not in name:  # batch-norm statistics still move at lr 0
             assert torch.equal(a, b), name
     assert card["init"]["weights_sha256"] == start_sha and card["steps"] == 2
+    # a fine-tune of the fine-tune keeps the whole lineage, and the card's markdown lists it
+    again = tmp_path / "again"
+    assert train.main(["--data", str(dataset_dir), "--out", str(again), "--epochs", "1", "--init", str(out / "last"), *TINY]) == 0
+    _, _, card2, _ = load_checkpoint(again / "last")
+    assert card2["init"]["weights_sha256"] == card["weights_sha256"] and card2["init"]["init"]["weights_sha256"] == start_sha
+    markdown = (again / "last" / "model_card.md").read_text()
+    assert str(first / "last") in markdown and str(out / "last") in markdown
     with pytest.raises(ValueError, match="network config differs"):
         train.main(["--data", str(dataset_dir), "--out", str(tmp_path / "bad"), "--epochs", "1", "--init", str(first / "last"), "--no-c2f", *TINY])
 

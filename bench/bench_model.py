@@ -8,6 +8,8 @@
   k-d tree neighbour search does no multiply-adds) next to the peak. Below 2048 points the network is the same configuration with
   every level scaled by N / 2048 (a model built for N-point inputs); the Detector instead resamples
   any cloud to its model's input size, and its end-to-end figures follow;
+- neighbour search: scipy's k-d tree (what CPU runs) against the dense distance top-k (what a GPU
+  runs), per level, and their ratio in the same run;
 - Detector: preprocess / network / decode + NMS per call at each cloud size, and decode + NMS as
   a share of the forward;
 - training throughput (samples/s, batch 8, fp32 and bf16) for the `default` and `paper` configs.
@@ -32,7 +34,7 @@ from model.data import GraspDataset, training_batch  # noqa: E402
 from model.detector import Detector  # noqa: E402
 from model.gripper import DEFAULT_GRIPPER  # noqa: E402
 from model.losses import gdn_loss  # noqa: E402
-from model.network import GDN, count_macs, named_config  # noqa: E402
+from model.network import GDN, count_macs, knn_dense, knn_kdtree, named_config  # noqa: E402
 from model.synthetic import write_box_dataset  # noqa: E402
 
 
@@ -87,6 +89,17 @@ def main() -> int:
                 t = timed(fwd, args.repeats)
                 rate = batch * flops / t / 1e9
                 print(f"{n:>6} {batch:>5} {dtype:>5} {t * 1e3:>9.1f} {rate:>8.1f} {100 * rate / peak[dtype]:>6.1f}%")
+
+    print(f"\nneighbour search, the largest graph of each level (median of {args.repeats})")
+    print(f"{'query':>6} {'source':>6} {'k':>3} {'batch':>5} {'k-d tree ms':>11} {'dense ms':>9} {'dense/tree':>10}")
+    runs = (base.num_points, *base.subsample[:-1])  # where each block runs; its first layer looks one level up
+    for b, k in enumerate(base.ks):
+        q, s = runs[b], runs[max(b - 1, 0)]
+        for batch in (1, 8):
+            src = torch.randn(batch, s, 3) * 0.05
+            t_tree = timed(lambda: knn_kdtree(src[:, :q], src, k), args.repeats)
+            t_dense = timed(lambda: knn_dense(src[:, :q], src, k), args.repeats)
+            print(f"{q:>6} {s:>6} {k:>3} {batch:>5} {t_tree * 1e3:>11.2f} {t_dense * 1e3:>9.2f} {t_dense / t_tree:>9.1f}x")
 
     det = Detector.load(args.checkpoint) if args.checkpoint else Detector(GDN(base), DEFAULT_GRIPPER)
     rng = np.random.default_rng(0)

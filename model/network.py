@@ -99,11 +99,11 @@ def knn(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor:
     """(B, Q, 3), (B, S, 3) -> (B, Q, k) indices of the k nearest source points (no grad)."""
     k = min(k, source.shape[1])
     if query.device.type == "cpu":
-        return _knn_kdtree(query, source, k)
-    return _knn_dense(query, source, k)
+        return knn_kdtree(query, source, k)
+    return knn_dense(query, source, k)
 
 
-def _knn_kdtree(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor:
+def knn_kdtree(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor:
     # On CPU a k-d tree visits O(k log S) points per query; the dense distances and their top-k
     # touch all S of them and were half of the forward pass.
     q = query.detach().float().numpy()
@@ -113,7 +113,7 @@ def _knn_kdtree(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tens
     return torch.from_numpy(np.stack(index).astype(np.int64, copy=False))
 
 
-def _knn_dense(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor:
+def knn_dense(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor:
     with torch.no_grad(), torch.autocast(query.device.type, enabled=False):
         q, s = query.float(), source.float()
         # |q|² is constant along a row, so |s|² - 2 q·s ranks the neighbours: one fused op.

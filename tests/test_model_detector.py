@@ -8,7 +8,7 @@ from model.checkpoint import load_checkpoint, save_checkpoint
 from model.detector import Detection, Detector, rotation_to_z
 from model.geometry import rotation_distance
 from model.gripper import DEFAULT_GRIPPER
-from model.network import GDN, _knn_dense, _knn_kdtree, knn, named_config
+from model.network import GDN, knn, knn_dense, knn_kdtree, named_config
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +128,7 @@ def test_kdtree_neighbours_are_the_dense_search_neighbours():
     source = torch.rand(2, 500, 3, generator=gen) * 0.1
     query = source[:, :120]
     for k in (1, 10, 20, 600):  # 600 > S: every point is a neighbour
-        tree, dense = _knn_kdtree(query, source, min(k, 500)), _knn_dense(query, source, min(k, 500))
+        tree, dense = knn_kdtree(query, source, min(k, 500)), knn_dense(query, source, min(k, 500))
         assert tree.shape == dense.shape == (2, 120, min(k, 500)) and tree.dtype == dense.dtype == torch.int64
         assert torch.equal(tree.sort(-1).values, dense.sort(-1).values)
     assert knn(query, source, 600).shape == (2, 120, 500)

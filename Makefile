@@ -28,8 +28,9 @@ dataset: setup
 	OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0
 
 train: setup-dev
-	OMP_NUM_THREADS=1 $(PY) -m model.train --data $(DATA) --out runs/main --init model/checkpoints/default \
-		--max-minutes 80 --epochs 10000 --samples-per-epoch 256 --batch-size 8 --lr 5e-4 --val-max 24 --threads 1 --seed 0
+	OMP_NUM_THREADS=1 $(VENV)/bin/torchrun --standalone --nproc_per_node 2 -m model.train --data $(DATA) --out runs/main \
+		--init model/checkpoints/default --max-minutes 85 --epochs 10000 --samples-per-epoch 512 --batch-size 8 --lr 3e-4 \
+		--val-max 24 --threads 1 --seed 1
 
 evaluate: setup-dev
 	$(PY) -m model.evaluate --checkpoint model/checkpoints/default --data $(DATA) --write

@@ -86,12 +86,16 @@ def _chunks(m: int, n: int, budget: int = 1_000_000):
         yield slice(start, min(m, start + step))
 
 
+def in_closing_region(coords: np.ndarray, gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = None) -> np.ndarray:
+    """(M, N) bool from grasp_frame_coordinates: for callers that need the coordinates too."""
+    return _in_box(coords, *gripper.closing_box(opening))
+
+
 def closing_region_mask(points: np.ndarray, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = None) -> np.ndarray:
     """(M, N) bool: point n lies in grasp m's closing region (at the given or maximum opening)."""
-    lower, upper = gripper.closing_box(opening)
     out = np.zeros((len(grasps), len(points)), dtype=bool)
     for s in _chunks(len(grasps), len(points)):
-        out[s] = _in_box(grasp_frame_coordinates(points, grasps[s]), lower, upper)
+        out[s] = in_closing_region(grasp_frame_coordinates(points, grasps[s]), gripper, opening)
     return out
 
 

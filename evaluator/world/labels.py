@@ -11,7 +11,8 @@ Rejected (neither good nor bad): the open gripper (fingers at maximum opening an
 grown by `collision_margin`) collides with the object, or with it along the straight approach
 from the pre-grasp pose `backoff` behind; any part of the hand dips below the table top; fewer
 than `min_enclosed` object points in the closing region. Collision and enclosure are exactly
-`model.gripper.gripper_collides` and `closing_region_mask`, the service's own filters.
+`model.gripper.gripper_collides` and `in_closing_region` (the box test of `closing_region_mask`),
+the service's own filters.
 Label: good when both contact patches (object points within `patch` of each finger's first
 contact) have a mean normal inside the friction cone of half-angle atan(mu) about the closing
 line; bad when one of them lies outside the wider cone atan(bad_mu) and one finger meets only
@@ -33,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from model.geometry import Grasps, rotation_from_approach_closing
-from model.gripper import DEFAULT_GRIPPER, GripperSpec, closing_region_mask, grasp_frame_coordinates, gripper_collides
+from model.gripper import DEFAULT_GRIPPER, GripperSpec, grasp_frame_coordinates, gripper_collides, in_closing_region
 
 from .objects import ObjectModel, cache_dir, spec_key
 from .scene import object_pose_matrix
@@ -159,9 +160,10 @@ def _pull_back(g: Grasps, gripper: GripperSpec, table_z: float, clearance: float
 def _recentre(points: np.ndarray, g: Grasps, gripper: GripperSpec, min_enclosed: int):
     """Centres each hand between the outermost enclosed points along its closing axis; returns
     the hands that enclose enough points (g is changed) and their masks before the move."""
-    mask = closing_region_mask(points, g, gripper)
+    coords = grasp_frame_coordinates(points, g)
+    mask = in_closing_region(coords, gripper)
     ok = mask.sum(1) >= min_enclosed
-    ymax, ymin = _extremes(mask, grasp_frame_coordinates(points, g)[1])
+    ymax, ymin = _extremes(mask, coords[1])
     shift = np.where(ok, (np.where(ok, ymax, 0) + np.where(ok, ymin, 0)) / 2, 0.0)
     g.position = g.position + g.closing * shift[:, None]
     return ok
@@ -201,8 +203,9 @@ def _label_batch(points, normals, g: Grasps, params: LabelParams, gripper: Gripp
     """Full check of candidate hands and their antipodal labels."""
     g = _feasible(points, g, params, gripper, table_z)
     # Contacts: the outermost enclosed points on each side and the patches behind them.
-    mask = closing_region_mask(points, g, gripper)
-    x, y, zc = grasp_frame_coordinates(points, g)  # (M, N) each: approach, closing, third axis
+    coords = grasp_frame_coordinates(points, g)
+    x, y, zc = coords  # (M, N) each: approach, closing, third axis
+    mask = in_closing_region(coords, gripper)
     ymax, ymin = _extremes(mask, y)
     left = mask & (y >= ymax[:, None] - params.patch)
     right = mask & (y <= ymin[:, None] + params.patch)

@@ -5,9 +5,10 @@
 - matmul peak: fp32 and bf16 2048 x 2048 products, GFLOP/s, measured in the same run;
 - network forward latency at batch 1 and 8 for 2048 / 1024 / 512 / 256 input points, fp32 and
   bf16 autocast, and the achieved GFLOP/s (2 x model.network.count_macs: the linear layers; the
-  k-d tree neighbour search does no multiply-adds) next to the peak. Below 2048 points the network is the same configuration with
-  every level scaled by N / 2048 (a model built for N-point inputs); the Detector instead resamples
-  any cloud to its model's input size, and its end-to-end figures follow;
+  k-d tree neighbour search does no multiply-adds) next to the peak. Below 2048 points the
+  network is the same configuration with every level scaled by N / 2048 (a model built for
+  N-point inputs); the Detector instead resamples any cloud to its model's input size, and its
+  end-to-end figures follow;
 - neighbour search: scipy's k-d tree (what CPU runs) against the dense distance top-k (what a GPU
   runs), per level, and their ratio in the same run;
 - Detector: preprocess / network / decode + NMS per call at each cloud size, and decode + NMS as

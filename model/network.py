@@ -16,8 +16,9 @@ function h(f_i, f_j - f_i) reparameterised, so the per-point products are comput
 and only gathered per edge (k times cheaper than an MLP per edge); norm and activation are applied
 after the max, which is the same thing for a positive norm scale and again k times cheaper.
 The neighbour graph is in xyz (static), not in feature space: cheaper, and the paper's point
-levels are spatial. On CPU it is found with scipy's k-d tree, elsewhere by dense distances. `extractor="pointnet"` drops the W_i f_i term: a PointNet++ set abstraction
-(shared MLP over neighbours' features and relative positions, max-pooled), the backbone ablation.
+levels are spatial. On CPU it is found with scipy's k-d tree, elsewhere by dense distances.
+`extractor="pointnet"` drops the W_i f_i term: a PointNet++ set abstraction (shared MLP over
+neighbours' features and relative positions, max-pooled), the backbone ablation.
 """
 
 from __future__ import annotations

@@ -70,6 +70,15 @@ def test_household_source_splits_by_name_stably():
         sources.select("household:x")
 
 
+def test_random_urdfs_count_takes_the_first_names_with_their_committed_split():
+    specs, split = sources.select("random_urdfs:40")
+    assert sorted(specs) == [f"{i:03d}" for i in range(40)]
+    full = {k: set(v) for k, v in sources.select("random_urdfs")[1].items()}
+    assert all(set(split[k]) == full[k] & set(specs) for k in ("train", "val")) and split["val"]
+    with pytest.raises(ValueError, match="random_urdfs:0"):
+        sources.select("random_urdfs:0")
+
+
 def test_heldout_set_is_val_only_and_the_builder_refuses_it_for_training(tmp_path):
     from evaluator import object_sets
     from evaluator.world.build_dataset import select_objects

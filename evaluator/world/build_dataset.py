@@ -194,12 +194,14 @@ def build(args) -> dict:
     (out / "objects").mkdir(parents=True, exist_ok=True)
     params = build_params(args)
     pfile = out / "build_params.json"
-    # Which objects (split, limit) may change between runs, so a folder can grow; what goes into
-    # each object's file may not.
-    per_object = {k: v for k, v in json.loads(json.dumps(params)).items() if k not in ("split", "limit")}
+    # Which objects (--objects, split, limit) may change between runs, so a folder can grow; what
+    # goes into each object's file may not.
+    selection = ("objects", "split", "limit")
+    per_object = {k: v for k, v in json.loads(json.dumps(params)).items() if k not in selection}
     if pfile.exists():
         old = json.loads(pfile.read_text())
-        if old["params"] != per_object or old["seed"] != args.seed:
+        old_per_object = {k: v for k, v in old["params"].items() if k not in selection}
+        if old_per_object != per_object or old["seed"] != args.seed:
             raise SystemExit(f"{out} was built with other parameters or seed ({pfile}); use another --out")
     else:
         write_json_atomic(pfile, indent=1, data={"params": per_object, "seed": args.seed})

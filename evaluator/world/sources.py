@@ -5,7 +5,8 @@
     sources.refuse_heldout(train_specs)                             # HeldOutError if a held-out mesh is among them
 
 An `--objects` value is one source or several joined with "+":
-- `random_urdfs`: PyBullet's 1,000 random_urdfs, split by the committed split.json;
+- `random_urdfs[:COUNT]`: PyBullet's 1,000 random_urdfs (or the first COUNT by name, 000 on), split
+  by the committed split.json, so a larger COUNT keeps every object's split;
 - `household[:COUNT[:SEED]]`: COUNT (default 500) generated household shapes of SEED (default 0)
   (evaluator.world.shapes); split 4:1 by a hash of each name, so a larger COUNT keeps every
   object's split;
@@ -94,6 +95,17 @@ def refuse_heldout(specs, purpose: str = "training") -> None:
         )
 
 
+def _count(text: str, default: int, name: str) -> int:
+    fields = text.split(":")[1:]
+    try:
+        count = int(fields[0]) if fields and fields[0] else default
+        if len(fields) > 1 or count < 1:
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"--objects {text!r}: expected {name}[:COUNT] with a positive integer") from None
+    return count
+
+
 def _household(text: str) -> tuple[dict, dict]:
     fields = text.split(":")[1:]
     try:
@@ -117,8 +129,10 @@ def is_named(text: str) -> bool:
 def _one(text: str, scale: float | None) -> tuple[dict, dict]:
     name = text.split(":")[0]
     if name == "random_urdfs":
-        split = {k: objects.split_names(k) for k in ("train", "val")}
-        return {s.name: s for s in objects.random_urdfs_objects()}, split
+        specs = {s.name: s for s in sorted(objects.random_urdfs_objects(), key=lambda s: s.name)}
+        specs = dict(list(specs.items())[: _count(text, len(specs), "random_urdfs")])
+        split = {k: [n for n in objects.split_names(k) if n in specs] for k in ("train", "val")}
+        return specs, split
     if name == "household":
         return _household(text)
     if name == "heldout":

@@ -103,6 +103,7 @@ def load_train_state(directory, optimizer: torch.optim.Optimizer) -> dict | None
 
 
 ABLATION_COLUMNS = ["variant", "ap_h", "ap_e", "steps", "samples_seen", "wall_time_s", "switches", "failed"]
+SIMULATION_COLUMNS = ["objects", "single_success", "clutter_completion", "clutter_grasp_success", "cleared"]
 
 
 def markdown_table(rows: list[dict], columns: list[str]) -> str:
@@ -128,7 +129,8 @@ def render_card(card: dict) -> str:
         f"- command: `{card.get('command', '')}`",
         f"- dataset: `{ds.get('path', '')}` (manifest sha256 `{ds.get('manifest_sha256', '')}`, "
         f"complete: {ds.get('complete')}, "
-        f"{ds.get('train_objects', '?')} train / {ds.get('val_objects', '?')} val objects)",
+        f"{ds.get('train_objects', '?')} train objects, {ds.get('train_scenes', 0)} train clutter scenes, "
+        f"{ds.get('val_objects', '?')} val objects)",
         f"- steps: {card.get('steps')}, epochs: {card.get('epochs')}, samples seen: {card.get('samples_seen')}, "
         f"wall time: {card.get('wall_time_s', 0):.0f} s, threads: {card.get('threads')}, "
         f"world size: {card.get('world_size', 1)}",
@@ -176,22 +178,22 @@ def render_card(card: dict) -> str:
             f"(epoch {v.get('epoch')})",
             "",
         ]
-    ev = card.get("evaluation")
-    if ev:
-        out += [
-            "## Validation AP by number of views (2048 points)",
-            "",
-            markdown_table(ev.get("views", []), ["views", "points", "ap_h", "ap_e", "clouds"]),
-            "",
-        ]
-        out += [
-            "## Validation AP by number of points (5 views)",
-            "",
-            markdown_table(ev.get("points", []), ["views", "points", "ap_h", "ap_e", "clouds"]),
-            "",
-        ]
+    for key, title in (("evaluation", "Validation"), ("heldout", "Public held-out set")):
+        ev = card.get(key)
+        if not ev:
+            continue
+        cols = ["views", "points", "ap_h", "ap_e", "clouds"]
+        out += [f"## {title} AP by number of views (2048 points)", "", markdown_table(ev.get("views", []), cols), ""]
+        out += [f"## {title} AP by number of points (5 views)", "", markdown_table(ev.get("points", []), cols), ""]
+        if ev.get("scenes"):
+            out += [f"## {title} clutter scenes AP (2048 points)", "", markdown_table(ev["scenes"], cols), ""]
         if ev.get("note"):
             out += [ev["note"], ""]
+    if card.get("simulation"):
+        sim = card["simulation"]
+        out += ["## Grasp success in simulation", "", markdown_table(sim.get("rows", []), SIMULATION_COLUMNS), ""]
+        if sim.get("note"):
+            out += [sim["note"], ""]
     ab = card.get("ablation")
     if ab:
         out += ["## Ablation (5 views, 2048 points)", "", markdown_table(ab.get("rows", []), ABLATION_COLUMNS), ""]

@@ -110,9 +110,12 @@ def read_object_file(path: str | Path) -> ObjectRecord:
 class GraspDataset:
     """The objects of one split (None: every object), loaded into memory (clouds and good grasps
     are small), in the manifest's order: an object's position there is its `index` in
-    object_cloud."""
+    object_cloud. `records`: "objects" (the manifest's objects), "scenes" (its clutter scenes,
+    evaluator/world/scene_dataset.py, read the same way) or "all" (objects, then scenes)."""
 
-    def __init__(self, root: str | Path, split: str | None):
+    def __init__(self, root: str | Path, split: str | None, records: str = "objects"):
+        if records not in ("objects", "scenes", "all"):
+            raise ValueError(f"records must be objects, scenes or all, not {records!r}")
         self.root = Path(root)
         manifest_path = self.root / "manifest.json"
         if not manifest_path.is_file():
@@ -126,7 +129,10 @@ class GraspDataset:
         ]
         self.objects: list[ObjectRecord] = []
         self.skipped: list[dict] = []  # {"name", "reason"}
-        for o in self.manifest.get("objects", []):
+        object_entries = [] if records == "scenes" else self.manifest.get("objects", [])
+        scene_entries = [] if records == "objects" else self.manifest.get("scenes", [])
+        self.n_scenes = 0  # how many of self.objects are clutter scenes (they come last)
+        for is_scene, o in [(False, o) for o in object_entries] + [(True, o) for o in scene_entries]:
             if split is not None and o.get("split") != split:
                 continue
             path = self.root / o.get("file", f"objects/{o['name']}.npz")
@@ -143,8 +149,10 @@ class GraspDataset:
                 self.skipped.append({"name": o["name"], "reason": reason})
             else:
                 self.objects.append(record)
+                self.n_scenes += is_scene
         if not self.objects:
-            raise ValueError(f"{self.root}: no usable objects" + (f" in split {split!r}" if split else ""))
+            what = "scenes" if records == "scenes" else "objects"
+            raise ValueError(f"{self.root}: no usable {what}" + (f" in split {split!r}" if split else ""))
 
     def __len__(self) -> int:
         return len(self.objects)
@@ -155,7 +163,8 @@ class GraspDataset:
             "manifest_sha256": self.manifest_sha256,
             "complete": bool(self.manifest.get("complete", False)),
             "generator_version": self.manifest.get("generator_version"),
-            "objects": len(self.objects),
+            "objects": len(self.objects) - self.n_scenes,
+            "scenes": self.n_scenes,
             "skipped": len(self.skipped),
         }
 
@@ -177,9 +186,19 @@ def object_cloud(
 
 
 def training_sample(
-    obj: ObjectRecord, rng: np.random.Generator, config: NetConfig, n_views: int, gripper: GripperSpec = DEFAULT_GRIPPER
+    obj: ObjectRecord,
+    rng: np.random.Generator,
+    config: NetConfig,
+    n_views: int,
+    gripper: GripperSpec = DEFAULT_GRIPPER,
+    min_views: int | None = None,
 ):
-    """One augmented cloud: points (N, 3) float32, targets (M, Ny, Nz, 8), positives (M, Ny, Nz)."""
+    """One augmented cloud: points (N, 3) float32, targets (M, Ny, Nz, 8), positives (M, Ny, Nz).
+
+    It fuses n_views views, or a uniform draw of min_views..n_views of them when min_views is
+    given and smaller (one camera's cloud is what the evaluator posts)."""
+    if min_views is not None and min_views < n_views:
+        n_views = int(rng.integers(min_views, n_views + 1))
     views = rng.choice(obj.n_views, size=min(n_views, obj.n_views), replace=False)
     pts = obj.views(np.sort(views))
     if len(pts) == 0:  # every drawn view happened to be empty: fall back to all views
@@ -195,7 +214,14 @@ def training_sample(
 
 
 def training_batch(
-    dataset: GraspDataset, indices, seed: int, epoch: int, config: NetConfig, n_views: int, gripper=DEFAULT_GRIPPER
+    dataset: GraspDataset,
+    indices,
+    seed: int,
+    epoch: int,
+    config: NetConfig,
+    n_views: int,
+    gripper=DEFAULT_GRIPPER,
+    min_views: int | None = None,
 ):
     """The samples `indices` (positions in the epoch's order) stacked: points (B, N, 3) float32,
     targets (B, M, Ny, Nz, 8) float32, positives (B, M, Ny, Nz) bool, as numpy arrays."""
@@ -203,7 +229,7 @@ def training_batch(
     pts, tgt, pos = zip(
         *(
             training_sample(
-                dataset.objects[order[i % len(dataset)]], generator(seed, epoch, i), config, n_views, gripper
+                dataset.objects[order[i % len(dataset)]], generator(seed, epoch, i), config, n_views, gripper, min_views
             )
             for i in indices
         )

@@ -5,7 +5,8 @@
 AP_H / AP_E (model.metrics) over the validation objects' fixed clouds (cloud 0 of
 model.data.object_cloud, the evaluator's `ap` task draws the same) through the Detector, top 10
 after NMS: at 1, 5 and 20 views (2048 points) and at 2048, 1024, 512
-and 256 points (5 views). --write stores the tables in the checkpoint's model card. The ablation
+and 256 points (5 views); and, where the dataset has validation clutter scenes, over those at 1
+and 5 views. --write stores the tables in the checkpoint's model card. The ablation
 table (variants trained with one budget) is model.ablation's.
 """
 
@@ -70,10 +71,17 @@ def validation_ap(
     }
 
 
-def tables(model: GDN, dataset: GraspDataset, max_objects: int = 0, gripper=DEFAULT_GRIPPER) -> dict:
+def tables(
+    model: GDN, dataset: GraspDataset, max_objects: int = 0, gripper=DEFAULT_GRIPPER, scenes: GraspDataset | None = None
+) -> dict:
+    """The views and points tables; with `scenes` (the validation clutter scenes) also their AP at
+    1 and 5 views (8 stored views per scene, so no 20-view row)."""
     views = [validation_ap(model, dataset, v, 2048, max_objects, gripper=gripper) for v in (1, 5, 20)]
     points = [validation_ap(model, dataset, 5, n, max_objects, gripper=gripper) for n in (2048, 1024, 512, 256)]
-    return {"views": views, "points": points}
+    out = {"views": views, "points": points}
+    if scenes is not None:
+        out["scenes"] = [validation_ap(model, scenes, v, 2048, max_objects, gripper=gripper) for v in (1, 5)]
+    return out
 
 
 def main(argv=None) -> int:
@@ -88,9 +96,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     dataset = GraspDataset(args.data, "val")
+    has_scenes = any(s.get("split") == "val" for s in dataset.manifest.get("scenes", []))
+    scenes = GraspDataset(args.data, "val", records="scenes") if has_scenes else None
     model, gripper, card, _ = load_checkpoint(args.checkpoint)
     t0 = time.time()
-    result = tables(model, dataset, args.max_objects, gripper)
+    result = tables(model, dataset, args.max_objects, gripper, scenes)
     result["note"] = (
         f"{result['views'][0]['clouds']} validation objects of {args.data} (manifest sha256 "
         f"{dataset.manifest_sha256[:12]}), one fixed cloud each; command: "

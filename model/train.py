@@ -61,6 +61,15 @@ def parse_args(argv=None):
     p.add_argument("--lr", type=float, default=1e-3, help="base learning rate (AdamW)")
     p.add_argument("--weight-decay", type=float, default=1e-4, help="AdamW weight decay")
     p.add_argument("--views", type=int, default=5, help="views fused per training cloud")
+    p.add_argument(
+        "--min-views",
+        type=int,
+        default=None,
+        help="fuse a uniform draw of MIN..--views views per training cloud instead (None: always --views)",
+    )
+    p.add_argument(
+        "--no-scenes", action="store_true", help="train on the dataset's objects only, not its clutter scenes"
+    )
     p.add_argument("--val-data", default=None, help="validation objects from this dataset folder (None: --data)")
     p.add_argument("--val-views", type=int, default=5, help="views fused per validation cloud")
     p.add_argument("--val-max", type=int, default=0, help="validate on at most this many objects (0: all)")
@@ -106,6 +115,8 @@ def parse_args(argv=None):
             p.error(f"argument {flag}: not a dataset folder (no manifest.json): {folder}")
     if Path(args.out).exists() and not Path(args.out).is_dir():
         p.error(f"argument --out: not a folder: {args.out}")
+    if args.min_views is not None and not 1 <= args.min_views <= args.views:
+        p.error(f"argument --min-views: must be between 1 and --views ({args.views}), not {args.min_views}")
     positive = {
         "--epochs": args.epochs,
         "--batch-size": args.batch_size,
@@ -157,7 +168,7 @@ def main(argv=None) -> int:
     if args.no_cos_roll:
         overrides["cos_roll"] = False
     config = named_config(args.config, **overrides)
-    train_set = GraspDataset(args.data, "train")
+    train_set = GraspDataset(args.data, "train", records="objects" if args.no_scenes else "all")
     val_set = GraspDataset(args.val_data or args.data, "val") if rank == 0 else None
     weights = LossWeights(rotation=args.w_rotation, translation=args.w_translation)
     gripper = DEFAULT_GRIPPER
@@ -221,7 +232,12 @@ def main(argv=None) -> int:
                 "not the shipped model."
             ),
             "command": command,
-            "dataset": {**train_set.summary(), "train_objects": len(train_set), "val_objects": len(val_set)},
+            "dataset": {
+                **train_set.summary(),
+                "train_objects": len(train_set) - train_set.n_scenes,
+                "train_scenes": train_set.n_scenes,
+                "val_objects": len(val_set),
+            },
             "network": config.to_dict(),
             "config_justification": JUSTIFICATION.get(config.name, ""),
             "loss_weights": weights.to_dict(),
@@ -261,7 +277,9 @@ def main(argv=None) -> int:
                 g["lr"] = lr_at(progress, args.lr)
             first = (s * world + rank) * args.batch_size
             samples = range(first, first + args.batch_size)
-            arrays = training_batch(train_set, samples, args.seed, epoch, config, args.views, gripper)
+            arrays = training_batch(
+                train_set, samples, args.seed, epoch, config, args.views, gripper, min_views=args.min_views
+            )
             pts, tgt, pos = (torch.from_numpy(a) for a in arrays)
             with autocast():
                 volume = net(pts)

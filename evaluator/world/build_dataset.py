@@ -44,6 +44,7 @@ def build_params(args) -> dict:
 
     return {
         "objects": args.objects,
+        "scenes": args.scenes,
         "scale": args.scale,
         "split": args.split,
         "limit": args.limit,
@@ -179,24 +180,88 @@ def record(name: str, split: str, path: Path) -> dict:
     }
 
 
-def _work(job):
-    return build_object(*job)
+def _call(job):
+    fn, job_args = job
+    return fn(*job_args)
 
 
 def _init_worker():
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
-def build(args) -> dict:
+def _fan_out(fn, jobs: list[tuple], workers: int, desc: str, total: int, failures: dict, ffile: Path):
+    """Runs fn(*job) for every job (in `workers` processes when > 1) and yields each finished
+    record; a failure ({"reason"}) goes into `failures` and failures.jsonl as it comes instead."""
     from tqdm import tqdm
 
+    bar = tqdm(total=total, initial=total - len(jobs), desc=desc, unit="item", file=sys.stderr)
+    if workers > 1 and jobs:
+        ctx = mp.get_context("spawn")  # fresh interpreters: no forked PyBullet state, env applies
+        pool = ctx.Pool(workers, initializer=_init_worker, maxtasksperchild=50)
+        results = pool.imap_unordered(_call, [(fn, j) for j in jobs])
+    else:
+        pool, results = None, (fn(*j) for j in jobs)
+    try:
+        for res in results:
+            if "reason" in res:
+                failures[res["name"]] = res
+                with open(ffile, "a") as fh:
+                    fh.write(json.dumps(res) + "\n")
+            else:
+                yield res
+            bar.update(1)
+            bar.set_postfix(failed=len(failures))
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+
+
+def scene_jobs(args, jobs, done: dict, failures: dict, out: Path, params: dict) -> tuple[list, dict, list]:
+    """(build_scene argument tuples still to run, records of the scenes already built, the wanted
+    scenes' names) for --scenes; each scene draws from the built objects of its split. A scene
+    recorded as failed is not tried again."""
+    from .scene_dataset import scene_members, scene_name, scene_split
+
+    wanted = [i for i in range(args.scenes) if args.split in ("all", scene_split(i))]
+    built = {
+        k: {s.name: (s, out / "objects" / f"{s.name}.npz") for s, sp in jobs if sp == k and s.name in done}
+        for k in ("train", "val")
+    }
+    todo, records = [], {}
+    for i in wanted:
+        name, pool = scene_name(i), built[scene_split(i)]
+        path = out / "scenes" / f"{name}.npz"
+        if path.exists():
+            records[name] = scene_record(name, scene_split(i), path)
+        elif name not in failures:
+            members = [pool[n] for n in scene_members(i, list(pool), args.seed)]
+            todo.append((i, members, str(out), params, args.seed))
+    return todo, records, [scene_name(i) for i in wanted]
+
+
+def scene_record(name: str, split: str, path: Path) -> dict:
+    with np.load(path) as z:
+        good = z["grasp_good"]
+        return {
+            "name": name,
+            "split": split,
+            "file": f"scenes/{path.name}",
+            "n_objects": len(z["object_names"]),
+            "n_good": int(good.sum()),
+            "n_bad": int((~good).sum()),
+            "n_views": len(z["view_offsets"]) - 1,
+        }
+
+
+def build(args) -> dict:
     out = Path(args.out)
     (out / "objects").mkdir(parents=True, exist_ok=True)
     params = build_params(args)
     pfile = out / "build_params.json"
-    # Which objects (--objects, split, limit) may change between runs, so a folder can grow; what
-    # goes into each object's file may not.
-    selection = ("objects", "split", "limit")
+    # Which objects (--objects, split, limit) and how many scenes may change between runs, so a
+    # folder can grow; what goes into each object's file may not.
+    selection = ("objects", "split", "limit", "scenes")
     per_object = {k: v for k, v in json.loads(json.dumps(params)).items() if k not in selection}
     if pfile.exists():
         old = json.loads(pfile.read_text())
@@ -221,35 +286,28 @@ def build(args) -> dict:
         elif spec.name not in failures:
             todo.append((spec, split, str(out), params, args.seed))
     t0 = time.time()
-    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="objects", unit="obj", file=sys.stderr)
-    if args.workers > 1:
-        ctx = mp.get_context("spawn")  # fresh interpreters: no forked PyBullet state, env applies
-        pool = ctx.Pool(args.workers, initializer=_init_worker, maxtasksperchild=50)
-        results = pool.imap_unordered(_work, todo)
-    else:
-        pool, results = None, map(_work, todo)
-    try:
-        for res in results:
-            if "reason" in res:
-                failures[res["name"]] = res
-                with open(ffile, "a") as fh:
-                    fh.write(json.dumps(res) + "\n")
-            else:
-                done[res["name"]] = res
-            bar.update(1)
-            bar.set_postfix(failed=len(failures))
-    finally:
-        bar.close()
-        if pool is not None:
-            pool.terminate()
+    for res in _fan_out(build_object, todo, args.workers, "objects", len(jobs), failures, ffile):
+        done[res["name"]] = res
     order = {spec.name: i for i, (spec, _) in enumerate(jobs)}
     wanted = set(order)
+    objects_complete = all(n in done or n in failures for n in wanted)
+    # Scenes draw from the built objects, so they wait until every object is done or failed.
+    scenes, scenes_wanted = {}, []
+    if args.scenes and objects_complete:
+        from .scene_dataset import build_scene
+
+        (out / "scenes").mkdir(exist_ok=True)
+        stodo, scenes, scenes_wanted = scene_jobs(args, jobs, done, failures, out, params)
+        for res in _fan_out(build_scene, stodo, args.workers, "scenes", len(scenes_wanted), failures, ffile):
+            scenes[res["name"]] = scene_record(res["name"], res["split"], out / res["file"])
+    wanted |= set(scenes_wanted)
     manifest = {
         "generator_version": GENERATOR_VERSION,
         "params": params,
         "seed": args.seed,
-        "complete": all(n in done or n in failures for n in wanted),
-        "objects": sorted((r for n, r in done.items() if n in wanted), key=lambda r: order[r["name"]]),
+        "complete": objects_complete and all(n in scenes or n in failures for n in scenes_wanted),
+        "objects": sorted((r for n, r in done.items() if n in order), key=lambda r: order[r["name"]]),
+        "scenes": sorted(scenes.values(), key=lambda r: r["name"]),
         "failures": [
             {"name": f["name"], "split": f.get("split"), "reason": f["reason"]}
             for n, f in sorted(failures.items())
@@ -277,6 +335,13 @@ def parse_args(argv=None):
     ap.add_argument(
         "--limit", type=int, default=None, help="at most N objects in all (train:val kept 4:1 with --split all)"
     )
+    ap.add_argument(
+        "--scenes",
+        type=int,
+        default=0,
+        help="clutter scenes of 2-10 built objects in the tray, every fifth one val "
+        "(evaluator/world/scene_dataset.py); built once every object is done",
+    )
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--views", type=int, default=N_VIEWS)
@@ -288,6 +353,8 @@ def parse_args(argv=None):
     args = ap.parse_args(argv)
     if args.workers < 1 or (args.limit is not None and args.limit < 1) or args.views < 1:
         ap.error("--workers, --limit and --views must be positive")
+    if args.scenes < 0:
+        ap.error("--scenes must be 0 or more")
     return args
 
 
@@ -295,7 +362,10 @@ def main(argv=None) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     args = parse_args(argv)
     m = build(args)
-    print(f"{args.out}: {len(m['objects'])} objects, {len(m['failures'])} failures, complete={m['complete']}")
+    print(
+        f"{args.out}: {len(m['objects'])} objects, {len(m['scenes'])} scenes, {len(m['failures'])} failures, "
+        f"complete={m['complete']}"
+    )
     for f in m["failures"]:
         print(f"  failed {f['name']}: {f['reason'].splitlines()[0][:200]}")
 

@@ -157,23 +157,24 @@ def make_single_object_scene(model: ObjectModel, seed: int, tries: int = PLACEME
         sc.close()
 
 
-def make_clutter_scene(models: list[ObjectModel], seed: int) -> Scene:
+def make_clutter_scene(models: list[ObjectModel], seed: int, orientations: list | None = None) -> Scene:
     """Objects (the paper: 7 different ones) dropped one by one into the tray, settled.
 
     Each is dropped physics.CLUTTER_DROP_CLEARANCE above the pile so far, over a random spot of a disc
-    of CLUTTER_RADIUS at the tray's centre, in a random orientation; the walls keep what rolls or
-    bounces inside. An object that still ends outside the tray stays in the scene (the evaluator
-    sees what a camera sees, and removes it as fallen out)."""
+    of CLUTTER_RADIUS at the tray's centre, in a random orientation (or the given quaternions, one
+    per model); the walls keep what rolls or bounces inside. An object that still ends outside the
+    tray stays in the scene (the evaluator sees what a camera sees, and removes it as fallen out)."""
     if not models:
         raise ValueError("a clutter scene needs at least one object")
     rng = np.random.default_rng(seed)
     sc = empty_scene(seed, tray=True)
     top = 0.0
-    for model in models:
+    for i, model in enumerate(models):
         r, a = CLUTTER_RADIUS * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi)
         h = _drop_height(model)
         start = [r * np.cos(a), r * np.sin(a), top + h + physics.CLUTTER_DROP_CLEARANCE]
-        body = spawn(sc.client, model, start, random_quaternion(rng))
+        quat = random_quaternion(rng)  # drawn either way, so given orientations change nothing else
+        body = spawn(sc.client, model, start, quat if orientations is None else orientations[i])
         sc.bodies.append(body)
         sc.models.append(model)
         physics.settle(sc.client, sc.bodies, max_steps=720)

@@ -22,21 +22,29 @@ $(VENV)/.stamp-%: pyproject.toml
 	$(PY) -m pip install --quiet -e ".[$*]"
 	touch $@
 
-# The full dataset and the model (README "Rebuilding"); every one of them resumes when rerun.
-# The next training set: random_urdfs plus generated household shapes, labeller v5 (physics-judged).
-# The shipped checkpoint was trained on datasets/random_urdfs_full (labeller v4): `make evaluate DATA=...`.
+# The dataset and the model (README "Rebuilding"); every one of them resumes when rerun.
+# The training set of the shipped checkpoint: 150 random_urdfs + 250 generated household shapes
+# (each split 4:1), labeller v5 (physics-judged), then 240 clutter scenes of them in the tray.
 DATA ?= datasets/mixed_v5
-OBJECTS ?= random_urdfs+household:500
+OBJECTS ?= random_urdfs:150+household:250
+SCENES ?= 240
+HELDOUT_DATA ?= datasets/heldout_v5
 dataset: setup
-	OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --objects $(OBJECTS) --split all --workers 2 --seed 0
+	OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --objects $(OBJECTS) --scenes $(SCENES) \
+		--split all --workers 2 --seed 0
+	OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(HELDOUT_DATA) --objects heldout --split val \
+		--workers 2 --seed 0
 
+# Fine-tunes the previous checkpoint on objects and scenes, with 1-5 views per cloud (the evaluator posts one).
 train: setup-dev
-	OMP_NUM_THREADS=1 $(VENV)/bin/torchrun --standalone --nproc_per_node 2 -m model.train --data $(DATA) --out runs/main \
-		--init model/checkpoints/default --max-minutes 85 --epochs 10000 --samples-per-epoch 512 --batch-size 8 --lr 3e-4 \
-		--val-max 24 --threads 1 --seed 1
+	OMP_NUM_THREADS=1 $(VENV)/bin/torchrun --standalone --nproc_per_node 2 -m model.train --data $(DATA) --out runs/mixed \
+		--init model/checkpoints/default --max-minutes 45 --epochs 10000 --samples-per-epoch 512 --batch-size 8 \
+		--lr 2e-4 --views 5 --min-views 1 --val-max 40 --threads 1 --seed 2
 
+# The card's AP tables: validation objects and scenes, then the public held-out set.
 evaluate: setup-dev
 	$(PY) -m model.evaluate --checkpoint model/checkpoints/default --data $(DATA) --write
+	$(PY) -m model.evaluate --checkpoint model/checkpoints/default --data $(HELDOUT_DATA) --key heldout --write
 
 ablation: setup-dev
 	OMP_NUM_THREADS=1 $(PY) -m model.ablation --data $(DATA) --out runs/ablation --epochs 10 --samples-per-epoch 800 \

@@ -93,6 +93,12 @@ def main(argv=None) -> int:
     p.add_argument("--max-objects", type=int, default=0, help="at most this many validation objects (0: all)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--write", action="store_true", help="store the results in the checkpoint's model card")
+    p.add_argument(
+        "--key",
+        default="evaluation",
+        choices=["evaluation", "heldout"],
+        help="the card's table it goes into: evaluation (validation objects) or heldout (the public held-out set)",
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     dataset = GraspDataset(args.data, "val")
@@ -102,14 +108,15 @@ def main(argv=None) -> int:
     t0 = time.time()
     result = tables(model, dataset, args.max_objects, gripper, scenes)
     result["note"] = (
-        f"{result['views'][0]['clouds']} validation objects of {args.data} (manifest sha256 "
+        f"{result['views'][0]['clouds']} {'held-out' if args.key == 'heldout' else 'validation'} objects of "
+        f"{args.data} (manifest sha256 "
         f"{dataset.manifest_sha256[:12]}), one fixed cloud each; command: "
         f"`{shlex.join(['python', '-m', 'model.evaluate', *(sys.argv[1:] if argv is None else argv)])}`"
     )
     result["wall_time_s"] = time.time() - t0
     print(json.dumps({"evaluation": result}, indent=2))
     if args.write:
-        card["evaluation"] = result
+        card[args.key] = result
         write_card(args.checkpoint, card)
     return 0
 

@@ -23,11 +23,11 @@ $(VENV)/.stamp-%: pyproject.toml
 	touch $@
 
 # The dataset and the model (README "Rebuilding"); every one of them resumes when rerun.
-# The training set of the shipped checkpoint: 150 random_urdfs + 250 generated household shapes
-# (each split 4:1), labeller v5 (physics-judged), then 240 clutter scenes of them in the tray.
+# The training set of the shipped checkpoint: 150 random_urdfs + 200 generated household shapes
+# (each split 4:1), labeller v5 (physics-judged), then 200 clutter scenes of them in the tray.
 DATA ?= datasets/mixed_v5
-OBJECTS ?= random_urdfs:150+household:250
-SCENES ?= 240
+OBJECTS ?= random_urdfs:150+household:200
+SCENES ?= 200
 HELDOUT_DATA ?= datasets/heldout_v5
 dataset: setup
 	OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --objects $(OBJECTS) --scenes $(SCENES) \
@@ -38,7 +38,7 @@ dataset: setup
 # Fine-tunes the previous checkpoint on objects and scenes, with 1-5 views per cloud (the evaluator posts one).
 train: setup-dev
 	OMP_NUM_THREADS=1 $(VENV)/bin/torchrun --standalone --nproc_per_node 2 -m model.train --data $(DATA) --out runs/mixed \
-		--init model/checkpoints/default --max-minutes 45 --epochs 10000 --samples-per-epoch 512 --batch-size 8 \
+		--init model/checkpoints/default --max-minutes 40 --epochs 10000 --samples-per-epoch 512 --batch-size 8 \
 		--lr 2e-4 --views 5 --min-views 1 --val-max 40 --threads 1 --seed 2
 
 # The card's AP tables: validation objects and scenes, then the public held-out set.

@@ -31,9 +31,9 @@ from .c2f import decode_volume
 from .checkpoint import WEIGHTS, load_checkpoint
 from .data import resample_indices
 from .geometry import SAME_GRASP_ANGLE_DEG, SAME_GRASP_DISTANCE, Grasps
-from .gripper import GripperSpec, gripper_collides, required_opening
+from .gripper import CloudIndex, GripperSpec, body_reach, required_opening
 from .network import GDN
-from .nms import nms_indices
+from .nms import GreedyNMS, best_first, nms_indices
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +43,9 @@ WIDTH_MARGIN = 0.005
 # With a filter (max_opening, collision_check), only this many best-scored candidates are
 # examined: widths cost O(candidates × points), so it bounds the latency when few grasps pass.
 MAX_SEARCH = 4096
+# Candidates taken through the filters at a time: NMS's block, and few enough that a search that
+# ends early does little work past the last grasp it needed.
+SEARCH_BLOCK = 128
 # Coordinates are metres; a bound keeps arithmetic far from float overflow (a posted 1e300 would
 # turn into inf inside the network) while being far beyond any robot's workspace.
 MAX_ABS_COORDINATE = 1000.0
@@ -351,10 +354,10 @@ class Detector:
 
         Order: max_opening drops candidates before NMS (a grasp too wide for the hand suppresses
         nothing); NMS; then the collision test on the survivors (`cloud` is the whole posted
-        cloud, or None for no test). Greedy NMS over a score-ordered prefix keeps exactly what full
-        NMS keeps within that prefix, so the filters run on a growing prefix of the candidates
-        until top_k pass or the search ends: no over-fetch factor, and no fewer than top_k when
-        that many pass.
+        cloud, or None for no test). Greedy NMS fed in score order keeps exactly what full NMS
+        keeps, so the candidates go through the filters a block at a time, and the search stops
+        as soon as top_k pass: no over-fetch factor, no fewer than top_k when that many pass among
+        the MAX_SEARCH best, and no work on the candidates after the last one needed.
         """
         finite = np.isfinite(cand.position).all(1) & np.isfinite(cand.rotation).all((1, 2)) & np.isfinite(cand.score)
         if not finite.all():
@@ -364,51 +367,47 @@ class Detector:
             kept = cand[nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)]
             kept.width = required_opening(net_points, kept, self.gripper, WIDTH_MARGIN)
             return kept.transformed(*to_input), 0.0
-        ranked = cand.sorted_by_score()[:MAX_SEARCH]
+        ranked = cand[best_first(cand.score, MAX_SEARCH)[0][:MAX_SEARCH]]  # a partial sort: as sorted_by_score
         width = np.full(len(ranked), np.nan)
-        collides = np.zeros(len(ranked), dtype=bool)
-        tested = np.zeros(len(ranked), dtype=bool)
         # Collision tests allowed: each costs one test per posted point.
         tests_left = len(ranked) if cloud is None or collision_budget is None else collision_budget // len(cloud)
         opening = max_opening if max_opening is not None else self.gripper.max_opening
-        collision_s, done, size = 0.0, 0, 16 * top_k
-        while True:
-            size = min(size, len(ranked))
+        nms = GreedyNMS(nms_distance, nms_angle_deg)
+        kept: list[int] = []
+        pending = np.zeros(0, dtype=np.int64)  # NMS survivors not yet collision-tested, best first
+        collision_s, start, index, tested = 0.0, 0, None, 0
+        while len(kept) < top_k and start < len(ranked):
+            block = np.arange(start, min(start + SEARCH_BLOCK, len(ranked)))
+            start = block[-1] + 1
             if max_opening is not None:
-                width[done:size] = required_opening(net_points, ranked[done:size], self.gripper, WIDTH_MARGIN)
-                fits = np.flatnonzero(width[:size] <= max_opening)
-            else:
-                fits = np.arange(size)
-            survivors = fits[
-                nms_indices(
-                    ranked.position[fits],
-                    ranked.rotation[fits],
-                    ranked.score[fits],
-                    nms_distance,
-                    nms_angle_deg,
-                    None if cloud is not None else top_k,
-                )
-            ]
-            exhausted = size == len(ranked)
-            if cloud is not None:
-                todo = survivors[~tested[survivors]][:tests_left]
-                if len(todo):
-                    t0 = time.perf_counter()
-                    collides[todo] = gripper_collides(
-                        cloud, ranked[todo].transformed(*to_input), self.gripper, opening=opening
-                    )
-                    collision_s += time.perf_counter() - t0
-                    tested[todo] = True
-                    tests_left -= len(todo)
-                survivors = survivors[tested[survivors] & ~collides[survivors]]
-                exhausted = exhausted or tests_left == 0
-            if len(survivors) >= top_k or exhausted:
-                kept = ranked[survivors[:top_k]]
-                kept.width = (
-                    width[survivors[:top_k]]
-                    if max_opening is not None
-                    else required_opening(net_points, kept, self.gripper, WIDTH_MARGIN)
-                )
-                return kept.transformed(*to_input), collision_s
-            done = size
-            size *= 4
+                width[block] = required_opening(net_points, ranked[block], self.gripper, WIDTH_MARGIN)
+                block = block[width[block] <= max_opening]
+            if cloud is None:  # every survivor is kept: the search ends with the top_k-th
+                survivors = block[nms.keep(ranked.position[block], ranked.rotation[block], top_k - len(kept))]
+                kept.extend(survivors.tolist())
+                continue
+            pending = np.concatenate([pending, block[nms.keep(ranked.position[block], ranked.rotation[block])]])
+            # Test at once as many survivors as may still be needed, judged by the share found free so
+            # far (one test costs a few calls whatever its size); all of them once the search ends.
+            free_share = max(len(kept) / tested, 0.25) if tested else 1.0
+            if len(pending) < (top_k - len(kept)) / free_share and start < len(ranked):
+                continue
+            todo, pending = pending[:tests_left], pending[tests_left:]
+            t0 = time.perf_counter()
+            if index is None:  # one k-d tree, over the points within reach of any of the ranked candidates
+                in_input = ranked.transformed(*to_input)
+                reach = body_reach(self.gripper, opening)
+                index = CloudIndex(cloud, (in_input.position.min(0), in_input.position.max(0)), reach)
+            hits = index.collides(in_input[todo], self.gripper, opening=opening)
+            collision_s += time.perf_counter() - t0
+            tests_left -= len(todo)
+            tested += len(todo)
+            kept.extend(todo[~hits].tolist())
+            if tests_left == 0:
+                break
+        kept = np.asarray(kept[:top_k], dtype=np.int64)
+        out = ranked[kept]
+        out.width = (
+            width[kept] if max_opening is not None else required_opening(net_points, out, self.gripper, WIDTH_MARGIN)
+        )
+        return out.transformed(*to_input), collision_s

@@ -143,14 +143,14 @@ class CloudIndex:
     """
 
     def __init__(self, points: np.ndarray, region: tuple[np.ndarray, np.ndarray] | None = None, reach: float = 0.0):
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        points = np.asarray(points).reshape(-1, 3)  # cropped in its own dtype (the float64 bounds compare exactly)
         if region is not None and len(points):
             lo, hi = np.asarray(region[0], dtype=np.float64) - reach, np.asarray(region[1], dtype=np.float64) + reach
             inside = (points[:, 0] >= lo[0]) & (points[:, 0] <= hi[0])
             for k in (1, 2):  # one axis at a time: cheaper than a stacked (N, 3) test
                 inside &= (points[:, k] >= lo[k]) & (points[:, k] <= hi[k])
             points = points[inside]
-        self.points = points
+        self.points = np.asarray(points, dtype=np.float64)
         self._tree = None
 
     def __len__(self) -> int:

@@ -7,7 +7,8 @@ taken in score-ordered blocks: a block is first checked against every grasp kept
 vectorised test), then the greedy keep loop runs inside the block. The only Python loop is that
 keep loop, and it stops as soon as `max_keep` grasps are kept, so top-k costs little; for the
 same reason only the best few thousand scores are sorted first (a partial sort), the rest only
-if the loop runs past them.
+if the loop runs past them. GreedyNMS is that block loop on its own, for a caller that feeds
+score-ordered candidates and stops when it has enough (Detector._select).
 """
 
 from __future__ import annotations
@@ -17,6 +18,19 @@ import numpy as np
 from .geometry import SAME_GRASP_ANGLE_DEG, SAME_GRASP_DISTANCE, Grasps, trace_threshold
 
 
+def _squared_distances(pos_a: np.ndarray, pos_b: np.ndarray) -> np.ndarray:
+    """(A, B) squared distances, one axis at a time (4x faster than an (A, B, 3) difference array),
+    summed as (x² + z²) + y²: the order numpy's einsum("abk,abk->ab") sums them in, so they round
+    as the previous implementation's (tests/reference_postprocess.py)."""
+    d = np.subtract.outer(pos_a[:, 0], pos_b[:, 0])
+    total = d * d
+    for k in (2, 1):
+        d = np.subtract.outer(pos_a[:, k], pos_b[:, k])
+        d *= d
+        total += d
+    return total
+
+
 def _similar(pos_a, cols_a, pos_b, cols_b, max_d2: float, min_trace: float) -> np.ndarray:
     """(A, B) bool: pairs within the translation and (symmetric) rotation thresholds.
 
@@ -24,8 +38,7 @@ def _similar(pos_a, cols_a, pos_b, cols_b, max_d2: float, min_trace: float) -> n
     over all A × B pairs when they are many (cheaper than gathering). Both take a column-dot
     product as (a0 b0 + a1 b1) + a2 b2, so they round alike.
     """
-    diff = pos_a[:, None, :] - pos_b[None, :, :]
-    near = np.einsum("abk,abk->ab", diff, diff) < max_d2
+    near = _squared_distances(pos_a, pos_b) < max_d2
     ia, ib = np.nonzero(near)
     if len(ia) == 0:
         return near
@@ -40,7 +53,7 @@ def _similar(pos_a, cols_a, pos_b, cols_b, max_d2: float, min_trace: float) -> n
     return near
 
 
-def _best_first(scores: np.ndarray, head: int):
+def best_first(scores: np.ndarray, head: int):
     """(the first `head` or more indices of the descending stable score order, a function that
     returns the rest of that order, or None when nothing is left): sorting all of a cloud's
     candidates costs more than the NMS of a top-k needs. Ties at the cut all go into the head."""
@@ -59,6 +72,49 @@ def _best_first(scores: np.ndarray, head: int):
     return first[np.argsort(neg[first], kind="stable")], rest
 
 
+class GreedyNMS:
+    """Greedy NMS fed in score order, a block at a time: `keep` returns which of the next
+    candidates survive the grasps kept so far and the better ones of their own block. Fed the
+    whole score order in any cut into blocks, it keeps exactly what nms_indices keeps, so a
+    caller that filters the survivors further (the collision check) can stop feeding as soon as
+    it has enough."""
+
+    def __init__(self, max_distance: float = SAME_GRASP_DISTANCE, max_angle_deg: float = SAME_GRASP_ANGLE_DEG):
+        self.max_d2 = max_distance**2
+        self.min_trace = trace_threshold(np.deg2rad(max_angle_deg))
+        self.kept_pos, self.kept_cols = np.zeros((0, 3)), np.zeros((0, 9))
+
+    def __len__(self) -> int:
+        return len(self.kept_pos)
+
+    def keep(self, positions: np.ndarray, rotations: np.ndarray, limit: int | None = None) -> np.ndarray:
+        """Indices into this block (best first, as given) of the survivors, at most `limit`."""
+        bpos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        # Rotation columns, flattened: tr(R_a R_bᵀ) per column is a dot product of these.
+        bcols = np.asarray(rotations, dtype=np.float64).transpose(0, 2, 1).reshape(-1, 9)
+        alive = np.ones(len(bpos), dtype=bool)
+        for k0 in range(0, len(self.kept_pos), 4096):  # against all grasps kept in earlier blocks
+            sl = slice(k0, k0 + 4096)
+            alive &= ~_similar(self.kept_pos[sl], self.kept_cols[sl], bpos, bcols, self.max_d2, self.min_trace).any(0)
+        live = np.flatnonzero(alive)  # the greedy loop runs over these only
+        inside = _similar(bpos[live], bcols[live], bpos[live], bcols[live], self.max_d2, self.min_trace)
+        suppressed = np.zeros(len(live), dtype=bool)
+        new: list[int] = []
+        limit = len(live) if limit is None else limit
+        i = 0
+        while len(new) < limit and i < len(live):
+            i += int(np.argmin(suppressed[i:]))
+            if suppressed[i]:
+                break
+            new.append(i)
+            suppressed[i + 1 :] |= inside[i, i + 1 :]
+            i += 1
+        chosen = live[np.asarray(new, dtype=np.int64)]
+        self.kept_pos = np.concatenate([self.kept_pos, bpos[chosen]])
+        self.kept_cols = np.concatenate([self.kept_cols, bcols[chosen]])
+        return chosen
+
+
 def nms_indices(
     positions: np.ndarray,
     rotations: np.ndarray,
@@ -71,11 +127,9 @@ def nms_indices(
     """Indices of the kept grasps, best first (ties in score: the lower index first)."""
     scores = np.asarray(scores)
     limit = len(scores) if max_keep is None else max_keep
-    order, rest = _best_first(scores, max(4096, 16 * limit) if max_keep is not None else len(scores))
+    order, rest = best_first(scores, max(4096, 16 * limit) if max_keep is not None else len(scores))
     positions, rotations = np.asarray(positions), np.asarray(rotations)  # read as float64 block by block
-    kept_pos, kept_cols = np.zeros((0, 3)), np.zeros((0, 9))
-    max_d2 = max_distance**2
-    min_trace = trace_threshold(np.deg2rad(max_angle_deg))
+    nms = GreedyNMS(max_distance, max_angle_deg)
     keep: list[int] = []
     start = 0
     while len(keep) < limit:
@@ -86,28 +140,7 @@ def nms_indices(
             continue
         # Gather lazily, block by block: top-k rarely looks past the first blocks.
         idx = order[start : start + block]
-        bpos = np.asarray(positions[idx], dtype=np.float64)
-        # Rotation columns, flattened: tr(R_a R_bᵀ) per column is a dot product of these.
-        bcols = np.asarray(rotations[idx], dtype=np.float64).transpose(0, 2, 1).reshape(-1, 9)
-        alive = np.ones(len(idx), dtype=bool)
-        for k0 in range(0, len(kept_pos), 4096):  # against all grasps kept in earlier blocks
-            sl = slice(k0, k0 + 4096)
-            alive &= ~_similar(kept_pos[sl], kept_cols[sl], bpos, bcols, max_d2, min_trace).any(0)
-        live = np.flatnonzero(alive)  # the greedy loop runs over these only
-        inside = _similar(bpos[live], bcols[live], bpos[live], bcols[live], max_d2, min_trace)
-        suppressed = np.zeros(len(live), dtype=bool)
-        new: list[int] = []
-        i = 0
-        while len(keep) + len(new) < limit and i < len(live):
-            i += int(np.argmin(suppressed[i:]))
-            if suppressed[i]:
-                break
-            new.append(i)
-            suppressed[i + 1 :] |= inside[i, i + 1 :]
-            i += 1
-        chosen = live[np.asarray(new, dtype=np.int64)]
-        keep.extend((start + chosen).tolist())
-        kept_pos, kept_cols = np.concatenate([kept_pos, bpos[chosen]]), np.concatenate([kept_cols, bcols[chosen]])
+        keep.extend((start + nms.keep(positions[idx], rotations[idx], limit - len(keep))).tolist())
         start += block
     return order[np.asarray(keep, dtype=np.int64)]
 

@@ -210,3 +210,46 @@ def test_kdtree_neighbours_are_the_dense_search_neighbours():
         assert tree.shape == dense.shape == (2, 120, min(k, 500)) and tree.dtype == dense.dtype == torch.int64
         assert torch.equal(tree.sort(-1).values, dense.sort(-1).values)
     assert knn(query, source, 600).shape == (2, 120, 500)
+
+
+@pytest.mark.parametrize("max_opening", [None, 0.05])
+def test_selection_equals_its_definition_with_the_previous_implementation(detector, max_opening):
+    """Detector._select (block-wise NMS, the collision test only on the survivors it needs, one k-d
+    tree) returns exactly: the fitting candidates, best first, after full greedy NMS, that the dense
+    collision test finds free, the first top_k, with their widths."""
+    from conftest import box_scene
+    from reference_postprocess import reference_gripper_collides, reference_nms_indices, reference_required_opening
+    from scipy.spatial.transform import Rotation
+
+    from model.detector import WIDTH_MARGIN
+
+    rng = np.random.default_rng(5)
+    scene = box_scene(20_000, seed=5).astype(np.float64)
+    net_points = scene[rng.choice(len(scene), 2048, replace=False)]
+    n = 1500  # below MAX_SEARCH: the definition's full NMS runs over all of them
+    centres = net_points[rng.choice(len(net_points), 60, replace=False)]
+    position = np.repeat(centres, n // 60, 0) + rng.normal(0, 0.01, (n, 3))
+    cand = Grasps(position, Rotation.random(n, random_state=5).as_matrix(), DEFAULT_GRIPPER.max_opening, rng.random(n))
+    to_input = (rotation_to_z([0.2, 0.1, 1.0]).T, np.array([0.3, -0.2, 0.1]))
+    cloud_in = scene @ to_input[0].T + to_input[1]  # the posted cloud, in the input frame
+    top_k = 30
+    got, _ = detector._select(cand, net_points, to_input, cloud_in, top_k, max_opening, None, 0.02, 5.0)
+
+    ranked = cand.sorted_by_score()
+    width = reference_required_opening(net_points, ranked, DEFAULT_GRIPPER, WIDTH_MARGIN)
+    fits = np.flatnonzero(width <= max_opening) if max_opening else np.arange(n)
+    survivors = fits[reference_nms_indices(ranked.position[fits], ranked.rotation[fits], ranked.score[fits])]
+    opening = max_opening or DEFAULT_GRIPPER.max_opening
+    hits = reference_gripper_collides(cloud_in, ranked[survivors].transformed(*to_input), DEFAULT_GRIPPER, opening)
+    assert 0 < hits.sum() < len(hits) - top_k, "the scene should make the collision test matter"
+    chosen = survivors[~hits][:top_k]
+    expected = ranked[chosen].transformed(*to_input)
+    assert len(got) == top_k
+    for key in ("position", "rotation", "score"):
+        np.testing.assert_array_equal(getattr(got, key), getattr(expected, key))
+    want_width = (
+        width[chosen]
+        if max_opening
+        else reference_required_opening(net_points, ranked[chosen], DEFAULT_GRIPPER, WIDTH_MARGIN)
+    )
+    np.testing.assert_array_equal(got.width, want_width)

@@ -95,3 +95,13 @@ def test_tied_and_nan_scores_keep_the_stable_order():
     for max_keep in (5, 200, 2000):
         ref = reference_nms_indices(g.position, g.rotation, scores, max_keep=max_keep)
         np.testing.assert_array_equal(nms_indices(g.position, g.rotation, scores, max_keep=max_keep), ref)
+
+
+def test_squared_distances_round_as_the_difference_array():
+    """NMS decides `< 2 cm` on these sums: they must equal the previous implementation's, bit for bit."""
+    from model.nms import _squared_distances
+
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(0, 0.02, (300, 3)), rng.normal(0, 0.02, (400, 3))
+    diff = a[:, None, :] - b[None, :, :]
+    np.testing.assert_array_equal(_squared_distances(a, b), np.einsum("abk,abk->ab", diff, diff))

@@ -16,6 +16,7 @@ with D = finger_depth, T = finger_thickness, H = finger_height, P = palm_depth.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 from itertools import chain
 
@@ -125,6 +126,14 @@ def _cell_spheres(boxes) -> tuple[np.ndarray, float, float]:
     return np.concatenate(centres), outer + SLACK, inner - SLACK
 
 
+@functools.lru_cache(maxsize=64)
+def _body_cells(gripper: GripperSpec, opening: float | None, margin: float):
+    """(the body's boxes grown by margin, their _cell_spheres): the same for every request with
+    the same opening, so made once (read-only)."""
+    boxes = [(lo - margin, hi + margin) for lo, hi in gripper.boxes(opening).values()]
+    return boxes, _cell_spheres(boxes)
+
+
 def _world(grasps: Grasps, local: np.ndarray) -> np.ndarray:
     """(M·C, 3): grasp-frame points `local` (C, 3) in the world frame, grasp-major."""
     return (grasps.position[:, None, :] + np.einsum("mij,cj->mci", grasps.rotation, local)).reshape(-1, 3)
@@ -189,7 +198,7 @@ class CloudIndex:
         self, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = None, margin: float = 0.0
     ) -> np.ndarray:
         """(M,) bool: as gripper_collides(the points, grasps, gripper, opening, margin)."""
-        boxes = [(lo - margin, hi + margin) for lo, hi in gripper.boxes(opening).values()]
+        boxes, (centres, outer, inner) = _body_cells(gripper, opening, margin)
         out = np.zeros(len(grasps), dtype=bool)
         finite = np.flatnonzero(np.isfinite(grasps.position).all(1) & np.isfinite(grasps.rotation).all((1, 2)))
         if len(self.points) == 0 or len(finite) == 0:
@@ -197,7 +206,6 @@ class CloudIndex:
         if len(finite) < len(grasps):
             out[finite] = self.collides(grasps[finite], gripper, opening, margin)
             return out
-        centres, outer, inner = _cell_spheres(boxes)
         if inner > 0:
             out |= self._any_within(grasps, centres, inner)  # a point well inside a box: a hit
         rest = np.flatnonzero(~out)

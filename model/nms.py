@@ -4,7 +4,8 @@ Sort by score; keep the best remaining grasp and suppress every grasp within `ma
 in translation and within `max_angle_deg` in the paper's rotation distance d (symmetric in the
 roll flip) of it; repeat. The result is exactly greedy NMS. To keep arrays small, candidates are
 taken in score-ordered blocks: a block is first checked against every grasp kept so far (one
-vectorised test), then the greedy keep loop runs inside the block. The only Python loop is that
+vectorised test: matrix products, with the pairs they leave in doubt recomputed, so every
+decision is the reference's), then the greedy keep loop runs inside the block. The only Python loop is that
 keep loop, and it stops as soon as `max_keep` grasps are kept, so top-k costs little; for the
 same reason only the best few thousand scores are sorted first (a partial sort), the rest only
 if the loop runs past them. GreedyNMS is that block loop on its own, for a caller that feeds
@@ -18,39 +19,45 @@ import numpy as np
 from .geometry import SAME_GRASP_ANGLE_DEG, SAME_GRASP_DISTANCE, Grasps, trace_threshold
 
 
-def _squared_distances(pos_a: np.ndarray, pos_b: np.ndarray) -> np.ndarray:
-    """(A, B) squared distances, one axis at a time (4x faster than an (A, B, 3) difference array),
-    summed as (x² + z²) + y²: the order numpy's einsum("abk,abk->ab") sums them in, so they round
-    as the previous implementation's (tests/reference_postprocess.py)."""
-    d = np.subtract.outer(pos_a[:, 0], pos_b[:, 0])
-    total = d * d
-    for k in (2, 1):
-        d = np.subtract.outer(pos_a[:, k], pos_b[:, k])
-        d *= d
-        total += d
-    return total
+def _pair_squared_distances(pos_a: np.ndarray, pos_b: np.ndarray) -> np.ndarray:
+    """(P,) squared distances of paired positions as the reference rounds them: the difference
+    summed as (x² + z²) + y², the order numpy's einsum("abk,abk->ab") sums it in."""
+    d = pos_a - pos_b
+    return (d[:, 0] * d[:, 0] + d[:, 2] * d[:, 2]) + d[:, 1] * d[:, 1]
+
+
+def _pair_traces(cols_a: np.ndarray, cols_b: np.ndarray) -> np.ndarray:
+    """(P,) symmetric traces of paired rotation columns as the reference rounds them: approach
+    column, plus |closing + third| to cover the roll flip; each column-dot (a0 b0 + a1 b1) + a2 b2."""
+    c = cols_a * cols_b
+    return c[:, 0:3].sum(1) + np.abs(c[:, 3:6].sum(1) + c[:, 6:9].sum(1))
+
+
+# Matrix products give every pair's squared distance and trace within a few ulps of the reference's
+# values (other order, FMA, |a|² + |b|² - 2 a·b: ulps of the squared norms): a pair farther than
+# this from a threshold is decided alike; the few closer ones are recomputed as the reference does.
+DOUBT = 1e-12
 
 
 def _similar(pos_a, cols_a, pos_b, cols_b, max_d2: float, min_trace: float) -> np.ndarray:
-    """(A, B) bool: pairs within the translation and (symmetric) rotation thresholds.
-
-    The rotation test runs on the pairs near in translation: gathered when they are few, dense
-    over all A × B pairs when they are many (cheaper than gathering). Both take a column-dot
-    product as (a0 b0 + a1 b1) + a2 b2, so they round alike.
-    """
-    near = _squared_distances(pos_a, pos_b) < max_d2
-    ia, ib = np.nonzero(near)
-    if len(ia) == 0:
-        return near
-    if len(ia) < near.size // 4:
-        c = cols_a[ia] * cols_b[ib]
-        # Symmetric trace: approach column, plus |closing + third| to cover the roll flip.
-        tr = c[:, 0:3].sum(1) + np.abs(c[:, 3:6].sum(1) + c[:, 6:9].sum(1))
-        near[ia[tr <= min_trace], ib[tr <= min_trace]] = False
-        return near
-    dots = [sum(np.multiply.outer(cols_a[:, k], cols_b[:, k]) for k in range(3 * col, 3 * col + 3)) for col in range(3)]
-    near &= dots[0] + np.abs(dots[1] + dots[2]) > min_trace
-    return near
+    """(A, B) bool: pairs within the translation and (symmetric) rotation thresholds, decided
+    exactly as the reference (tests/reference_postprocess.py) decides them; three matrix products
+    do the work, cheaper than an (A, B, 3) difference array and gathered pairs."""
+    norm_a, norm_b = np.einsum("ak,ak->a", pos_a, pos_a), np.einsum("bk,bk->b", pos_b, pos_b)
+    d2 = pos_a @ (-2.0 * pos_b.T)
+    d2 += norm_a[:, None]
+    d2 += norm_b[None, :]
+    d2_doubt = DOUBT + 1e-13 * (norm_a.max(initial=0.0) + norm_b.max(initial=0.0))
+    tr = np.abs(cols_a[:, 3:] @ cols_b[:, 3:].T)  # closing and third columns at once
+    tr += cols_a[:, :3] @ cols_b[:, :3].T
+    surely = (d2 < max_d2 - d2_doubt) & (tr > min_trace + DOUBT)
+    maybe = (d2 < max_d2 + d2_doubt) & (tr > min_trace - DOUBT)
+    ja, jb = np.nonzero(maybe & ~surely)
+    if len(ja):
+        surely[ja, jb] = (_pair_squared_distances(pos_a[ja], pos_b[jb]) < max_d2) & (
+            _pair_traces(cols_a[ja], cols_b[jb]) > min_trace
+        )
+    return surely
 
 
 def best_first(scores: np.ndarray, head: int):

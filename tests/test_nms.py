@@ -97,11 +97,42 @@ def test_tied_and_nan_scores_keep_the_stable_order():
         np.testing.assert_array_equal(nms_indices(g.position, g.rotation, scores, max_keep=max_keep), ref)
 
 
-def test_squared_distances_round_as_the_difference_array():
-    """NMS decides `< 2 cm` on these sums: they must equal the previous implementation's, bit for bit."""
-    from model.nms import _squared_distances
+def test_pair_squared_distances_round_as_the_difference_array():
+    """NMS decides its doubtful pairs on these sums: they must equal the reference's, bit for bit."""
+    from model.nms import _pair_squared_distances
 
     rng = np.random.default_rng(4)
     a, b = rng.normal(0, 0.02, (300, 3)), rng.normal(0, 0.02, (400, 3))
     diff = a[:, None, :] - b[None, :, :]
-    np.testing.assert_array_equal(_squared_distances(a, b), np.einsum("abk,abk->ab", diff, diff))
+    ia, ib = np.meshgrid(np.arange(300), np.arange(400), indexing="ij")
+    pairs = _pair_squared_distances(a[ia.ravel()], b[ib.ravel()]).reshape(300, 400)
+    np.testing.assert_array_equal(pairs, np.einsum("abk,abk->ab", diff, diff))
+
+
+def test_decisions_at_the_thresholds_are_the_reference_ones():
+    """Pairs placed within an ulp of 2 cm and of 5°, near the origin and 900 m from it: the matrix
+    products cannot decide them, the exact recomputation must."""
+    from model.nms import _similar
+
+    rng = np.random.default_rng(6)
+    n = 400
+    for origin in (0.0, 900.0):
+        base = origin + rng.uniform(-0.05, 0.05, (n, 3))
+        direction = rng.normal(size=(n, 3))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        other = base + direction * 0.02 * (1 + rng.integers(-3, 4, n)[:, None] * 1e-16)
+        angle = np.deg2rad(10.0) * (1 + rng.integers(-3, 4, n) * 1e-15)  # d = half the geodesic angle
+        rots = Rotation.random(n, random_state=6).as_matrix()
+        turned = rots @ Rotation.from_rotvec(np.column_stack([np.zeros(n), np.zeros(n), angle])).as_matrix()
+        close = np.where(rng.random(n)[:, None] < 0.5, base, other)
+        g = make(np.concatenate([base, close]), np.concatenate([rots, turned]), np.r_[np.ones(n), np.zeros(n)])
+        pos, cols = g.position, g.rotation.transpose(0, 2, 1).reshape(-1, 9)
+        from reference_postprocess import _similar as reference_similar
+
+        from model.geometry import trace_threshold
+
+        t = trace_threshold(np.deg2rad(5.0))
+        np.testing.assert_array_equal(
+            _similar(pos[:n], cols[:n], pos[n:], cols[n:], 0.02**2, t),
+            reference_similar(pos[:n], cols[:n], pos[n:], cols[n:], 0.02**2, t),
+        )

@@ -29,7 +29,7 @@ services:
       # inside the container: every interface (the published port decides who reaches it)
       GDN_HOST: 0.0.0.0
       GDN_API_KEYS: ${GDN_API_KEYS:-}
-      GDN_TORCH_THREADS: ${GDN_TORCH_THREADS:-0}
+      GDN_TORCH_THREADS: ${GDN_TORCH_THREADS:-1}
       GDN_MAX_CONCURRENT: ${GDN_MAX_CONCURRENT:-1}
       GDN_LOG_LEVEL: ${GDN_LOG_LEVEL:-info}
     healthcheck:

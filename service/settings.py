@@ -17,8 +17,9 @@ class Settings(BaseSettings):
 
     # None: the checkpoint shipped with the package (model/checkpoints/default).
     checkpoint: Path | None = None
-    # Intra-op threads of torch; 0 keeps torch's default (one per core).
-    torch_threads: int = Field(0, ge=0, le=256)
+    # Intra-op threads of torch; 0 keeps torch's default (one per core). One by default: beside other
+    # work on the machine, more threads wait for each other (service/README.md, "Threads").
+    torch_threads: int = Field(1, ge=0, le=256)
 
     # Request limits. The body limit is checked against Content-Length before reading, and
     # again while streaming; the point limit while parsing, before the points are built.

@@ -89,3 +89,33 @@ def test_flags_override_the_environment(tmp_path):
     finally:
         process.terminate()
         process.wait(30)
+
+
+THREADS_PROBE = """
+import os, service
+import torch
+from service.observability import Metrics
+from service.settings import Settings
+from service.state import ServiceState
+ServiceState(Settings(), Metrics()).load()
+print(torch.get_num_threads(), os.environ["OPENBLAS_NUM_THREADS"], os.environ["OMP_WAIT_POLICY"])
+"""
+
+
+@pytest.mark.parametrize("env, expected", [({}, "1 1 PASSIVE"), ({"GDN_TORCH_THREADS": "2"}, "2 1 PASSIVE")])
+def test_a_loaded_service_runs_one_torch_and_one_blas_thread_unless_told(env, expected):
+    clean = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith("GDN_") and k not in ("OMP_WAIT_POLICY", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
+    }
+    proc = subprocess.run(
+        [sys.executable, "-c", THREADS_PROBE],
+        cwd=REPO,
+        env={**clean, **env},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split("\n")[-2] == expected

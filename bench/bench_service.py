@@ -217,8 +217,9 @@ class PreviousPostprocessing:
 
         self.detector = Detector.load(None, threads=threads)
         self.requests = [Request(self.detector, c, SCENE_TOP_K, True, True) for c in clouds]
-        self.round(1)  # warm-up, not counted
         self.times: dict[str, list[float]] = {"previous": [], "current": []}
+        self.round(1)  # warm-up, not counted
+        self.times = {"previous": [], "current": []}
 
     def round(self, rep: int) -> None:
         for req in self.requests:

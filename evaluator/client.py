@@ -10,7 +10,7 @@ the detector.
         client.detect_file("examples/cloud.ply")        # .ply, .pcd, .npy as they are on disk
         client.detect_depth(depth, fx=..., fy=..., cx=..., cy=..., camera_pose=None)  # (H, W) metres
         client.detect_file("examples/depth.png", fx=..., fy=..., cx=..., cy=...)      # 16-bit millimetres
-        client.detect_batch([cloud_a, cloud_b], top_k=5)  # one network pass, a Detection per cloud
+        client.detect_batch([cloud_a, cloud_b], top_k=5)  # one request, a Detection per cloud
 
 Options are the service's (top_k, up, workspace_min, workspace_max, collision_check, max_opening,
 remove_table, voxel_size, format; see openapi.json). `api_key` is one of the server's GDN_API_KEYS.
@@ -209,7 +209,7 @@ class GraspClient:
         return self._post(buffer.getvalue(), "application/x-npy", top_k, {**camera, **options})
 
     def detect_batch(self, clouds: list, top_k: int = 10, **options) -> list[Detection]:
-        """Several clouds (each N×3 or an Open3D cloud) with shared options, in one network pass (JSON)."""
+        """Several clouds (each N×3 or an Open3D cloud) with shared options, in one request (JSON)."""
         arrays = [np.asarray(c.points) if hasattr(c, "points") else np.asarray(c) for c in clouds]
         body = {
             "clouds": [np.asarray(a, dtype=np.float32).reshape(-1, 3).tolist() for a in arrays],

@@ -9,7 +9,7 @@ then select, as VGN does):
 3. resample to the network's input size in a seeded random order (a fixed seed per call, so the
    same cloud gives the same grasps; the order depends only on N, so a translated cloud gets the
    same points), and centre on the mean of the resampled points;
-4. one network pass for the whole batch and C2F decoding of every (point, cell);
+4. the network, NETWORK_CHUNK clouds per pass, and C2F decoding of every (point, cell);
 5. selection (`_select`): candidates best first; with max_opening those needing a wider opening
    are dropped; greedy NMS; with collision_check those whose open gripper contains a point of
    the whole posted cloud (also outside the workspace) are dropped; the first top_k survivors,
@@ -43,6 +43,9 @@ WIDTH_MARGIN = 0.005
 # With a filter (max_opening, collision_check), only this many best-scored candidates are
 # examined: widths cost O(candidates × points), so it bounds the latency when few grasps pass.
 MAX_SEARCH = 4096
+# Clouds per network pass in detect_batch: on CPU a pass over more is slower per cloud than one
+# pass per cloud (bench/bench_service.py, batch against single requests).
+NETWORK_CHUNK = 1
 # Candidates taken through the filters at a time: NMS's block, and few enough that a search that
 # ends early does little work past the last grasp it needed.
 SEARCH_BLOCK = 128
@@ -64,6 +67,10 @@ class DetectorInputError(ValueError):
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot serve: the message names the file and what was expected."""
+
+
+class DeviceError(ValueError):
+    """The device asked for is not there (e.g. cuda on a machine without a GPU)."""
 
 
 @dataclass
@@ -110,8 +117,12 @@ class Detector:
         checkpoint_hash: str = "",
         seed: int = 0,
         threads: int | None = None,
+        device: str = "cpu",
     ):
-        self.model = model.eval()
+        self.device = torch.device(device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise DeviceError(f"device {device!r} asked for, but torch sees no CUDA device (torch.cuda.is_available())")
+        self.model = model.to(self.device).eval()
         self.gripper = gripper
         self.model_card = dict(model_card or {})
         self.checkpoint_hash = checkpoint_hash
@@ -252,7 +263,8 @@ class Detector:
         nms_distance: float = SAME_GRASP_DISTANCE,
         nms_angle_deg: float = SAME_GRASP_ANGLE_DEG,
     ) -> list[Detection]:
-        """Grasps for each cloud, best first, in its own frame; one network pass for all clouds.
+        """Grasps for each cloud, best first, in its own frame; one call for all clouds (as fast per cloud
+        as single calls: the network takes NETWORK_CHUNK of them per pass).
 
         workspace: None or (lower corner, upper corner) of an axis-aligned crop box.
         max_opening: drop grasps that need a wider opening (at most the gripper's opening).
@@ -294,19 +306,21 @@ class Detector:
             pts = pts[resample_indices(len(pts), n_in, np.random.default_rng(self.seed))]
             centres[i] = pts.mean(0)
             prepared[i] = pts - centres[i]
-        t1 = t2 = time.perf_counter()
+        t1 = time.perf_counter()
         grasps = {i: Grasps.empty() for i in range(len(clouds))}
-        collision_s = 0.0
-        if runnable:
-            batch = torch.from_numpy(np.stack([prepared[i] for i in runnable]).astype(np.float32))
+        network_s = collision_s = 0.0
+        m = self.model.config.num_grasp_points
+        for start in range(0, len(runnable), NETWORK_CHUNK):
+            chunk = runnable[start : start + NETWORK_CHUNK]
+            t_net = time.perf_counter()
+            batch = torch.from_numpy(np.stack([prepared[i] for i in chunk]).astype(np.float32)).to(self.device)
             with torch.inference_mode():
                 volume = self.model(batch)
-                pos, rots, scores = decode_volume(
-                    volume, batch[:, : self.model.config.num_grasp_points], self.gripper, self.model.config.cos_roll
-                )
-            t2 = time.perf_counter()
-            for b, i in enumerate(runnable):
-                cand = Grasps(pos[b].numpy(), rots[b].numpy(), self.gripper.max_opening, scores[b].numpy())
+                decoded = decode_volume(volume, batch[:, :m], self.gripper, self.model.config.cos_roll)
+                pos, rots, scores = (t.cpu().numpy() for t in decoded)  # .cpu() waits for a GPU to finish
+            network_s += time.perf_counter() - t_net
+            for b, i in enumerate(chunk):
+                cand = Grasps(pos[b], rots[b], self.gripper.max_opening, scores[b])
                 # Back to the input frame: x_in = rotᵀ (x_model + centre).
                 to_input = (rot.T, rot.T @ centres[i])
                 cloud = checked[i] if collision_check else None
@@ -322,12 +336,11 @@ class Detector:
                     nms_angle_deg,
                 )
                 collision_s += seconds
-        t3 = time.perf_counter()
-        # One network pass serves the batch: every detection reports the batch's times.
+        # Every detection of a batch reports the batch's times.
         timings = {
             "preprocess_s": t1 - t0,
-            "network_s": t2 - t1,
-            "decode_nms_s": t3 - t2 - collision_s,
+            "network_s": network_s,
+            "decode_nms_s": time.perf_counter() - t1 - network_s - collision_s,
             "collision_s": collision_s,
         }
         return [

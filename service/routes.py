@@ -209,12 +209,13 @@ def _parse_batch(kind: str, body, limits):
     response_model=BatchResponse,
     responses=ERROR_RESPONSES,
     openapi_extra=_request_body(
-        "A BatchRequest: several clouds with shared options, one network pass. Refused with 422 as for POST /detect: "
+        "A BatchRequest: several clouds with shared options in one request (as fast per cloud as single requests). "
+        "Refused with 422 as for POST /detect: "
         "workspace_min above workspace_max in any coordinate, an `up` shorter than 1e-6, NaN or infinite coordinates, "
         "a cloud with fewer than min_points points.",
         False,
     ),
-    summary="Grasps for several clouds in one network pass",
+    summary="Grasps for several clouds in one request",
     dependencies=[Depends(require_key)],
 )
 async def detect_batch(request: Request):

@@ -3,11 +3,11 @@ post-processing and, with --peer, another service with the same /detect contract
 against single requests at every batch size; torch threads beside a CPU-bound neighbour; extras.
 
     python bench/bench_service.py [--reps 15] [--scenes 8 | --clouds box] [--peer URL] [--neighbour]
-                                  [--batch-reps 2] [--extras]
+                                  [--threads N] [--device cuda] [--batch-reps 2] [--no-previous] [--extras]
 
 Starts a real server process (`python -m service`, shipped checkpoint, the service's default
-thread settings unless --threads) and posts with the evaluator's own client
-(evaluator.client.GraspClient: raw float32 bodies, options in the query string):
+thread settings unless --threads, GDN_DEVICE from --device) and posts with the evaluator's own
+client (evaluator.client.GraspClient: raw float32 bodies, options in the query string):
 - scene: what `single --seed 21` posts (the object and the table around it, ~9k points, rendered
   by evaluator.grasping.render_scene_cloud; `--clouds box`: seeded 9,000-point box scenes
   instead, no PyBullet), top_k 50, collision_check, the evaluator's workspace crop;
@@ -15,11 +15,13 @@ thread settings unless --threads) and posts with the evaluator's own client
 Each stage is the server's own timing of that request (parse, queue, preprocess, network,
 decode+NMS+widths, collision); encode+transfer is the round trip less the server's total. The
 previous post-processing (tests/reference_postprocess.py, as bench_postprocess.py runs it) is
-timed in this process on the same clouds, interleaved with the current one, and swapped into the
-round trip for the previous end-to-end figure. --peer URL posts the same requests to that service,
-interleaved with ours (Contact-GraspNet cannot be installed here; any URL that answers POST
-/detect as ours does works, e.g. a second instance of this service). The machine may be busy:
-compare the ratios, which are measured in the same run. Prints figures; never passes or fails on time.
+timed in this process on the same clouds (on the CPU), interleaved with the current one, and
+swapped into the round trip for the previous end-to-end figure. --peer URL posts the same
+requests to that service, interleaved with ours (Contact-GraspNet cannot be installed here; any
+URL that answers POST /detect as ours does works, e.g. a second instance of this service).
+--neighbour compares thread settings, one server each, in rounds alone and beside a CPU-bound
+process, alternating. The machine may be busy: compare the ratios, which are measured in the
+same run. Prints figures; never passes or fails on time.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import signal
 import sys
 import tempfile
 import threading
@@ -171,12 +174,12 @@ def box_scene_clouds(n: int) -> list[np.ndarray]:
     return [box_scene(9000, seed=100 + i) for i in range(n)]
 
 
-def measure_mix(clients: dict, requests: list, reps: int, each_round=None) -> dict:
+def measure_mix(clients: dict, requests: list, reps: int, each_round=None, warmup: bool = True) -> dict:
     """{(client name, kind): [(round trip s, the server's timings), ...]}: every request to every
-    client in turn (GraspClient.detect), `reps` rounds after one warm-up round; `each_round(rep)`
-    runs after each counted round (in-process work interleaved with the requests)."""
+    client in turn (GraspClient.detect), `reps` rounds after one warm-up round (unless not
+    `warmup`); `each_round(rep)` runs after each counted round (in-process work interleaved)."""
     out: dict = {}
-    for rep in range(reps + 1):
+    for rep in range(0 if warmup else 1, reps + 1):
         for kind, cloud, options in requests:
             for name, client in clients.items():
                 d = client.detect(cloud, **options)
@@ -265,13 +268,19 @@ def busy_neighbour(seconds: float) -> None:
 
 @contextmanager
 def neighbour():
-    """One CPU-bound process beside the server while the block runs: a second job on the box."""
+    """One CPU-bound process, a second job on the box: yields `running(on)`, which lets it spin or
+    stops it (SIGSTOP/SIGCONT), so rounds with and without it can alternate."""
     proc = mp.get_context("spawn").Process(target=busy_neighbour, args=(3600.0,), daemon=True)
     proc.start()
     time.sleep(1.0)  # let it import and start spinning
+
+    def running(on: bool) -> None:
+        os.kill(proc.pid, signal.SIGCONT if on else signal.SIGSTOP)
+
     try:
-        yield
+        yield running
     finally:
+        os.kill(proc.pid, signal.SIGCONT)
         proc.terminate()
         proc.join()
 
@@ -285,23 +294,31 @@ THREAD_SETTINGS = (
 
 
 def thread_check(requests: list, reps: int, log_dir: Path) -> None:
-    """The mix against one server per thread setting (interleaved), alone and beside a neighbour."""
+    """The mix against one server per thread setting, rounds alone and beside a neighbour alternating
+    (so a change in the machine's other load falls on both alike)."""
     servers = {}
     try:
         for label, env in THREAD_SETTINGS:
             servers[label] = start_server(log_dir, GDN_LOG_LEVEL="warning", **env)
         clients = {label: GraspClient(server.url) for label, server in servers.items()}
-        alone = measure_mix(clients, requests, reps)
-        with neighbour():
-            beside = measure_mix(clients, requests, reps)
-        print("\nthread settings, alone and beside one CPU-bound neighbour process (round trip ms)")
+        measure_mix(clients, requests, 0)  # warm-up
+        samples: dict = {False: {}, True: {}}
+        with neighbour() as running:
+            for rep in range(2 * reps):
+                beside = bool(rep % 2) != bool(rep // 2 % 2)  # off, on, on, off, ...: neither always first
+                running(beside)
+                for key, values in measure_mix(clients, requests, 1, warmup=False).items():
+                    samples[beside].setdefault(key, []).extend(values)
+        print(
+            f"\nthread settings, {reps} rounds alone and {reps} beside one CPU-bound neighbour process, "
+            "alternating (round trip ms)"
+        )
         print(
             f"  {'setting':<30} {'kind':<6} {'alone p50':>9} {'p95':>7} {'neighbour p50':>13} {'p95':>7} {'ratio':>6}"
         )
         for label in clients:
             for kind in ("scene", "plain"):
-                a = [s[0] for s in alone[(label, kind)]]
-                b = [s[0] for s in beside[(label, kind)]]
+                a, b = ([s[0] for s in samples[on][(label, kind)]] for on in (False, True))
                 print(
                     f"  {label:<30} {kind:<6} {pct(a, 50):9.1f} {pct(a, 95):7.1f} {pct(b, 50):13.1f} "
                     f"{pct(b, 95):7.1f} {np.median(b) / np.median(a):5.2f}x"
@@ -408,6 +425,7 @@ def main() -> None:
     )
     parser.add_argument("--peer", metavar="URL", help="another service with the same POST /detect, timed alike")
     parser.add_argument("--threads", type=int, help="the server's GDN_TORCH_THREADS (default: 1, the service's)")
+    parser.add_argument("--device", help="the server's GDN_DEVICE (cpu, cuda, cuda:N; default: cpu)")
     parser.add_argument("--neighbour", action="store_true", help="also compare thread settings beside a busy process")
     parser.add_argument("--batch-reps", type=int, default=2, help="rounds of the batch-size comparison (0: skip it)")
     parser.add_argument("--no-previous", action="store_true", help="leave out the previous post-processing")
@@ -423,6 +441,8 @@ def main() -> None:
     settings = {"GDN_MAX_CONCURRENT": "1", "GDN_QUEUE_SIZE": "64", "GDN_LOG_LEVEL": "warning"}
     if args.threads is not None:
         settings["GDN_TORCH_THREADS"] = str(args.threads)
+    if args.device is not None:
+        settings["GDN_DEVICE"] = args.device
     print(f"load average at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; server settings {settings}")
     clouds = box_scene_clouds(args.scenes) if args.clouds == "box" else None
     if clouds is None:
@@ -446,7 +466,7 @@ def main() -> None:
             for size, t_batch, t_single in rows:
                 print(f"  {size:>6} {t_batch * 1e3:8.1f} {t_single * 1e3:8.1f} {t_batch / t_single:15.2f}x")
         if args.neighbour:
-            thread_check(requests, max(3, args.reps // 2), log_dir)
+            thread_check(requests, args.reps, log_dir)
         if args.extras:
             extras(server, args)
         print(f"\nserver peak resident memory (VmHWM): {peak_rss_mib(server.process.pid):.0f} MiB")

@@ -36,11 +36,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        from model.detector import CheckpointError
+        from model.detector import CheckpointError, DeviceError
 
         try:
             await state.start()
-        except CheckpointError as exc:
+        except (CheckpointError, DeviceError) as exc:
             log.critical("cannot serve: %s", exc)
             raise
         yield

@@ -20,6 +20,9 @@ class Settings(BaseSettings):
     # Intra-op threads of torch; 0 keeps torch's default (one per core). One by default: beside other
     # work on the machine, more threads wait for each other (service/README.md, "Threads").
     torch_threads: int = Field(1, ge=0, le=256)
+    # Where the network runs: cpu, or cuda / cuda:N (the neighbour search then runs dense on the GPU;
+    # the post-processing stays on the CPU). A cuda device torch cannot see stops startup.
+    device: str = Field("cpu", pattern=r"^(cpu|cuda(:[0-9]+)?)$")
 
     # Request limits. The body limit is checked against Content-Length before reading, and
     # again while streaming; the point limit while parsing, before the points are built.

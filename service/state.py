@@ -40,17 +40,26 @@ class ServiceState:
     def load(self) -> None:
         """Load the checkpoint and derive the request limits (blocking; no warm-up).
 
-        A checkpoint that cannot serve raises model.detector.CheckpointError naming the file.
+        A checkpoint that cannot serve raises model.detector.CheckpointError naming the file; a
+        device that is not there, model.detector.DeviceError.
         """
         from model.detector import Detector  # imports torch: only when serving
 
         path = self.settings.checkpoint
-        d = self.detector = Detector.load(path, threads=self.settings.torch_threads or None)
+        d = self.detector = Detector.load(
+            path, threads=self.settings.torch_threads or None, device=self.settings.device
+        )
         self.limits = Limits(
             d.min_points, self.settings.max_points, d.gripper.max_opening, self.settings.max_batch_clouds
         )
         self.metrics.model.info({"name": d.name, "checkpoint_hash": d.checkpoint_hash})
-        log.info("loaded checkpoint %s (%s, sha256 %s)", path or "shipped default", d.name, d.checkpoint_hash[:12])
+        log.info(
+            "loaded checkpoint %s (%s, sha256 %s) on %s",
+            path or "shipped default",
+            d.name,
+            d.checkpoint_hash[:12],
+            d.device,
+        )
 
     async def start(self) -> None:
         self._watch = asyncio.create_task(watch_event_loop(self.metrics))

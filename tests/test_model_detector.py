@@ -10,6 +10,7 @@ from model.detector import (
     Detection,
     Detector,
     DetectorInputError,
+    DeviceError,
     rotation_to_z,
 )
 from model.geometry import Grasps, rotation_distance
@@ -253,3 +254,42 @@ def test_selection_equals_its_definition_with_the_previous_implementation(detect
         else reference_required_opening(net_points, ranked[chosen], DEFAULT_GRIPPER, WIDTH_MARGIN)
     )
     np.testing.assert_array_equal(got.width, want_width)
+
+
+CUDA = torch.cuda.is_available()
+
+
+def test_the_gpu_paths_dense_neighbour_search_gives_the_cpu_grasps(monkeypatch):
+    """On a CUDA device the network finds neighbours by dense distances (model.network.knn): the
+    same Detector path, run here on the CPU with the dense search forced, gives the same grasps."""
+    from conftest import box_scene
+
+    from model import network
+
+    shipped = Detector.load(None, device="cpu")
+    pts = box_scene(3000, seed=7)
+    options = {"top_k": 10, "collision_check": True}
+    tree = shipped.detect(pts, **options).grasps
+    monkeypatch.setattr(network, "knn", network.knn_dense)
+    dense = shipped.detect(pts, **options).grasps
+    assert_same_grasps(tree, dense, atol=1e-5)
+
+
+@pytest.mark.skipif(CUDA, reason="a CUDA device is present: the refusal of a missing one cannot be shown")
+def test_a_cuda_device_torch_cannot_see_is_refused_by_name():
+    with pytest.raises(DeviceError, match="'cuda'.*no CUDA device"):
+        Detector.load(None, device="cuda")
+
+
+@pytest.mark.skipif(not CUDA, reason="no CUDA device (torch.cuda.is_available() is False): GPU path not run")
+def test_detector_on_cuda_gives_the_cpu_grasps():
+    from conftest import box_scene
+
+    pts = box_scene(3000, seed=7)
+    on_cpu, on_gpu = (Detector.load(None, device=d) for d in ("cpu", "cuda"))
+    assert next(on_gpu.model.parameters()).is_cuda
+    for options in ({"top_k": 10}, {"top_k": 20, "collision_check": True}):
+        # float32 on another device: scores agree to rounding; near-ties may swap, so compare the best few.
+        a, b = (d.detect(pts, **options).grasps for d in (on_cpu, on_gpu))
+        np.testing.assert_allclose(a.score[:5], b.score[:5], atol=1e-4)
+        np.testing.assert_allclose(a.position[:5], b.position[:5], atol=1e-3)

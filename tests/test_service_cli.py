@@ -44,6 +44,7 @@ def test_help_prints_usage_with_defaults_and_starts_nothing():
         (["--checkpoint", "/no/such/checkpoint"], {}, "argument --checkpoint (or GDN_CHECKPOINT): no such folder"),
         (["--log-level", "loud"], {}, "argument --log-level (or GDN_LOG_LEVEL)"),
         ([], {"GDN_MAX_POINTS": "many"}, "GDN_MAX_POINTS"),
+        ([], {"GDN_DEVICE": "tpu"}, "GDN_DEVICE"),
         (["--portt", "1"], {}, "unrecognized arguments: --portt"),
     ],
 )
@@ -119,3 +120,13 @@ def test_a_loaded_service_runs_one_torch_and_one_blas_thread_unless_told(env, ex
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.split("\n")[-2] == expected
+
+
+def test_a_cuda_device_that_is_not_there_stops_startup_naming_it():
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is present: the service would start on it")
+    proc = run_cli("--port", str(free_port()), GDN_DEVICE="cuda", GDN_TORCH_THREADS="1")
+    assert proc.returncode != 0
+    assert "cannot serve: device 'cuda' asked for, but torch sees no CUDA device" in proc.stdout + proc.stderr

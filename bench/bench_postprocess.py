@@ -14,8 +14,9 @@ Request mix (shipped checkpoint, `--threads` torch threads):
 Previous: decode every cell, NMS to 4 × top_k when filtering collisions (the service's
 COLLISION_CANDIDATES) else top_k, widths of those, collision test of all of them against the
 cloud, the first top_k free. Current: the same decode, then the Detector's own selection
-(Detector._select: NMS over a growing score-ordered prefix, the collision test on its survivors,
-with the k-d tree collision test and block NMS of model.gripper / model.nms). Figures are per
+(Detector._select: the ranked candidates block by block through NMS (model.nms.GreedyNMS), the
+collision test on the survivors it still needs, one k-d tree per request (model.gripper.CloudIndex),
+until top_k pass). Figures are per
 request: median and p95 in ms; `network` is the forward pass of the same request, the budget the
 post-processing is held to.
 Prints figures; never passes or fails on time.

@@ -295,7 +295,8 @@ THREAD_SETTINGS = (
 
 def thread_check(requests: list, reps: int, log_dir: Path) -> None:
     """The mix against one server per thread setting, rounds alone and beside a neighbour alternating
-    (so a change in the machine's other load falls on both alike)."""
+    (so a change in the machine's other load falls on both alike). Only the server being measured
+    runs: the others are stopped (SIGSTOP), so no idle server's OpenMP threads spin beside it."""
     servers = {}
     try:
         for label, env in THREAD_SETTINGS:
@@ -303,15 +304,28 @@ def thread_check(requests: list, reps: int, log_dir: Path) -> None:
         clients = {label: GraspClient(server.url) for label, server in servers.items()}
         measure_mix(clients, requests, 0)  # warm-up
         samples: dict = {False: {}, True: {}}
+
+        def only(label: str) -> None:
+            for other, server in servers.items():
+                if other != label:
+                    os.kill(server.process.pid, signal.SIGSTOP)
+            os.kill(servers[label].process.pid, signal.SIGCONT)
+
         with neighbour() as running:
             for rep in range(2 * reps):
                 beside = bool(rep % 2) != bool(rep // 2 % 2)  # off, on, on, off, ...: neither always first
                 running(beside)
-                for key, values in measure_mix(clients, requests, 1, warmup=False).items():
-                    samples[beside].setdefault(key, []).extend(values)
+                labels = list(clients)[rep % len(clients) :] + list(clients)[: rep % len(clients)]
+                for label in labels:  # each setting first in turn
+                    only(label)
+                    results = measure_mix({label: clients[label]}, requests, 1, warmup=False)
+                    for key, values in results.items():
+                        samples[beside].setdefault(key, []).extend(values)
+        for server in servers.values():
+            os.kill(server.process.pid, signal.SIGCONT)
         print(
             f"\nthread settings, {reps} rounds alone and {reps} beside one CPU-bound neighbour process, "
-            "alternating (round trip ms)"
+            "alternating, one server running at a time (round trip ms)"
         )
         print(
             f"  {'setting':<30} {'kind':<6} {'alone p50':>9} {'p95':>7} {'neighbour p50':>13} {'p95':>7} {'ratio':>6}"
@@ -327,6 +341,7 @@ def thread_check(requests: list, reps: int, log_dir: Path) -> None:
             client.close()
     finally:
         for server in servers.values():
+            os.kill(server.process.pid, signal.SIGCONT)  # a stopped process cannot act on SIGTERM
             server.stop()
 
 

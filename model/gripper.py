@@ -16,6 +16,7 @@ with D = finger_depth, T = finger_thickness, H = finger_height, P = palm_depth.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 from itertools import chain
 
@@ -125,6 +126,14 @@ def _cell_spheres(boxes) -> tuple[np.ndarray, float, float]:
     return np.concatenate(centres), outer + SLACK, inner - SLACK
 
 
+@functools.lru_cache(maxsize=64)
+def _body_cells(gripper: GripperSpec, opening: float | None, margin: float):
+    """(the body's boxes grown by margin, their _cell_spheres): the same for every request with
+    the same opening, so made once (read-only)."""
+    boxes = [(lo - margin, hi + margin) for lo, hi in gripper.boxes(opening).values()]
+    return boxes, _cell_spheres(boxes)
+
+
 def _world(grasps: Grasps, local: np.ndarray) -> np.ndarray:
     """(M·C, 3): grasp-frame points `local` (C, 3) in the world frame, grasp-major."""
     return (grasps.position[:, None, :] + np.einsum("mij,cj->mci", grasps.rotation, local)).reshape(-1, 3)
@@ -143,14 +152,14 @@ class CloudIndex:
     """
 
     def __init__(self, points: np.ndarray, region: tuple[np.ndarray, np.ndarray] | None = None, reach: float = 0.0):
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        points = np.asarray(points).reshape(-1, 3)  # cropped in its own dtype (the float64 bounds compare exactly)
         if region is not None and len(points):
             lo, hi = np.asarray(region[0], dtype=np.float64) - reach, np.asarray(region[1], dtype=np.float64) + reach
             inside = (points[:, 0] >= lo[0]) & (points[:, 0] <= hi[0])
             for k in (1, 2):  # one axis at a time: cheaper than a stacked (N, 3) test
                 inside &= (points[:, k] >= lo[k]) & (points[:, k] <= hi[k])
             points = points[inside]
-        self.points = points
+        self.points = np.asarray(points, dtype=np.float64)
         self._tree = None
 
     def __len__(self) -> int:
@@ -189,7 +198,7 @@ class CloudIndex:
         self, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = None, margin: float = 0.0
     ) -> np.ndarray:
         """(M,) bool: as gripper_collides(the points, grasps, gripper, opening, margin)."""
-        boxes = [(lo - margin, hi + margin) for lo, hi in gripper.boxes(opening).values()]
+        boxes, (centres, outer, inner) = _body_cells(gripper, opening, margin)
         out = np.zeros(len(grasps), dtype=bool)
         finite = np.flatnonzero(np.isfinite(grasps.position).all(1) & np.isfinite(grasps.rotation).all((1, 2)))
         if len(self.points) == 0 or len(finite) == 0:
@@ -197,7 +206,6 @@ class CloudIndex:
         if len(finite) < len(grasps):
             out[finite] = self.collides(grasps[finite], gripper, opening, margin)
             return out
-        centres, outer, inner = _cell_spheres(boxes)
         if inner > 0:
             out |= self._any_within(grasps, centres, inner)  # a point well inside a box: a hit
         rest = np.flatnonzero(~out)

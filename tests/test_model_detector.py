@@ -10,6 +10,7 @@ from model.detector import (
     Detection,
     Detector,
     DetectorInputError,
+    DeviceError,
     rotation_to_z,
 )
 from model.geometry import Grasps, rotation_distance
@@ -210,3 +211,85 @@ def test_kdtree_neighbours_are_the_dense_search_neighbours():
         assert tree.shape == dense.shape == (2, 120, min(k, 500)) and tree.dtype == dense.dtype == torch.int64
         assert torch.equal(tree.sort(-1).values, dense.sort(-1).values)
     assert knn(query, source, 600).shape == (2, 120, 500)
+
+
+@pytest.mark.parametrize("max_opening", [None, 0.05])
+def test_selection_equals_its_definition_with_the_previous_implementation(detector, max_opening):
+    """Detector._select (block-wise NMS, the collision test only on the survivors it needs, one k-d
+    tree) returns exactly: the fitting candidates, best first, after full greedy NMS, that the dense
+    collision test finds free, the first top_k, with their widths."""
+    from conftest import box_scene
+    from reference_postprocess import reference_gripper_collides, reference_nms_indices, reference_required_opening
+    from scipy.spatial.transform import Rotation
+
+    from model.detector import WIDTH_MARGIN
+
+    rng = np.random.default_rng(5)
+    scene = box_scene(20_000, seed=5).astype(np.float64)
+    net_points = scene[rng.choice(len(scene), 2048, replace=False)]
+    n = 1500  # below MAX_SEARCH: the definition's full NMS runs over all of them
+    centres = net_points[rng.choice(len(net_points), 60, replace=False)]
+    position = np.repeat(centres, n // 60, 0) + rng.normal(0, 0.01, (n, 3))
+    cand = Grasps(position, Rotation.random(n, random_state=5).as_matrix(), DEFAULT_GRIPPER.max_opening, rng.random(n))
+    to_input = (rotation_to_z([0.2, 0.1, 1.0]).T, np.array([0.3, -0.2, 0.1]))
+    cloud_in = scene @ to_input[0].T + to_input[1]  # the posted cloud, in the input frame
+    top_k = 30
+    got, _ = detector._select(cand, net_points, to_input, cloud_in, top_k, max_opening, None, 0.02, 5.0)
+
+    ranked = cand.sorted_by_score()
+    width = reference_required_opening(net_points, ranked, DEFAULT_GRIPPER, WIDTH_MARGIN)
+    fits = np.flatnonzero(width <= max_opening) if max_opening else np.arange(n)
+    survivors = fits[reference_nms_indices(ranked.position[fits], ranked.rotation[fits], ranked.score[fits])]
+    opening = max_opening or DEFAULT_GRIPPER.max_opening
+    hits = reference_gripper_collides(cloud_in, ranked[survivors].transformed(*to_input), DEFAULT_GRIPPER, opening)
+    assert 0 < hits.sum() < len(hits) - top_k, "the scene should make the collision test matter"
+    chosen = survivors[~hits][:top_k]
+    expected = ranked[chosen].transformed(*to_input)
+    assert len(got) == top_k
+    for key in ("position", "rotation", "score"):
+        np.testing.assert_array_equal(getattr(got, key), getattr(expected, key))
+    want_width = (
+        width[chosen]
+        if max_opening
+        else reference_required_opening(net_points, ranked[chosen], DEFAULT_GRIPPER, WIDTH_MARGIN)
+    )
+    np.testing.assert_array_equal(got.width, want_width)
+
+
+CUDA = torch.cuda.is_available()
+
+
+def test_the_gpu_paths_dense_neighbour_search_gives_the_cpu_grasps(monkeypatch):
+    """On a CUDA device the network finds neighbours by dense distances (model.network.knn): the
+    same Detector path, run here on the CPU with the dense search forced, gives the same grasps."""
+    from conftest import box_scene
+
+    from model import network
+
+    shipped = Detector.load(None, device="cpu")
+    pts = box_scene(3000, seed=7)
+    options = {"top_k": 10, "collision_check": True}
+    tree = shipped.detect(pts, **options).grasps
+    monkeypatch.setattr(network, "knn", network.knn_dense)
+    dense = shipped.detect(pts, **options).grasps
+    assert_same_grasps(tree, dense, atol=1e-5)
+
+
+@pytest.mark.skipif(CUDA, reason="a CUDA device is present: the refusal of a missing one cannot be shown")
+def test_a_cuda_device_torch_cannot_see_is_refused_by_name():
+    with pytest.raises(DeviceError, match="'cuda'.*no CUDA device"):
+        Detector.load(None, device="cuda")
+
+
+@pytest.mark.skipif(not CUDA, reason="no CUDA device (torch.cuda.is_available() is False): GPU path not run")
+def test_detector_on_cuda_gives_the_cpu_grasps():
+    from conftest import box_scene
+
+    pts = box_scene(3000, seed=7)
+    on_cpu, on_gpu = (Detector.load(None, device=d) for d in ("cpu", "cuda"))
+    assert next(on_gpu.model.parameters()).is_cuda
+    for options in ({"top_k": 10}, {"top_k": 20, "collision_check": True}):
+        # float32 on another device: scores agree to rounding; near-ties may swap, so compare the best few.
+        a, b = (d.detect(pts, **options).grasps for d in (on_cpu, on_gpu))
+        np.testing.assert_allclose(a.score[:5], b.score[:5], atol=1e-4)
+        np.testing.assert_allclose(a.position[:5], b.position[:5], atol=1e-3)

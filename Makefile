@@ -23,10 +23,10 @@ $(VENV)/.stamp-%: pyproject.toml
 	touch $@
 
 # The dataset and the model (README "Rebuilding"); every one of them resumes when rerun.
-# The training set of the shipped checkpoint: 150 random_urdfs + 200 generated household shapes
+# The training set of the shipped checkpoint: 150 random_urdfs + 150 generated household shapes
 # (each split 4:1), labeller v5 (physics-judged), then 200 clutter scenes of them in the tray.
 DATA ?= datasets/mixed_v5
-OBJECTS ?= random_urdfs:150+household:200
+OBJECTS ?= random_urdfs:150+household:150
 SCENES ?= 200
 HELDOUT_DATA ?= datasets/heldout_v5
 dataset: setup

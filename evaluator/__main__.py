@@ -26,6 +26,7 @@ from pathlib import Path
 
 from model.fileio import jsonable, write_json_atomic
 
+from .backends import add_backend_arguments, backend_from_args
 from .client import DEFAULT_URL, GraspClient, ServiceError
 from .object_sets import PREPARE_TASK, prepare, resolve
 from .results import ResultsStore, RunMismatch, first_line
@@ -69,7 +70,10 @@ def _common(p: argparse.ArgumentParser) -> None:
         help="metres per mesh unit of bare OBJ/STL files in --objects (e.g. 0.001 for mm)",
     )
     p.add_argument("--max-objects", type=int, default=None, help="use only the first N objects of the set (quick runs)")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default: %(default)s)")
+    p.add_argument(
+        "--workers", type=int, default=1, help="parallel workers: processes, or Ray actors with --backend ray"
+    )
+    add_backend_arguments(p)
     p.add_argument(
         "--timeout",
         type=float,
@@ -292,6 +296,7 @@ def main(argv: list[str] | None = None) -> int:
         what = "holds no trial records (trials.jsonl)" if args.out.is_dir() else "no such folder"
         print(f"error: --out {args.out}: {what}; run a task with this --out first", file=sys.stderr)
         return 2
+    backend = backend_from_args(parser, args) if args.command != "report" else None
     store = ResultsStore(args.out)
     if args.command == "report":
         old = store.load_json("summary.json", {})
@@ -312,6 +317,7 @@ def main(argv: list[str] | None = None) -> int:
             "card_val": card_ap(card, args),
         }
         failed_objects = {}
+        workers = {"workers": args.workers, "backend": backend, "progress": not args.no_progress}  # every phase's
         for name in tasks:
             task = importlib.import_module(TASKS[name])
             params = {**task.params(args), "seed": args.seed, "checkpoint_hash": service["checkpoint_hash"]}
@@ -323,9 +329,7 @@ def main(argv: list[str] | None = None) -> int:
                 used = {n for spec in specs for n in task.objects_of(spec)}
                 used -= set(failed_objects)  # (`all`: an object that failed for one task is not tried again)
                 todo = [o for o in resolve(args.objects, args.scale, args.max_objects) if o.name in used]
-                failed_objects |= prepare(
-                    todo, store, workers=args.workers, timeout=args.prepare_timeout, progress=not args.no_progress
-                )
+                failed_objects |= prepare(todo, store, timeout=args.prepare_timeout, **workers)
                 for spec in specs:
                     reasons = [f"{n}: {failed_objects[n]}" for n in task.objects_of(spec) if n in failed_objects]
                     if reasons:
@@ -336,10 +340,9 @@ def main(argv: list[str] | None = None) -> int:
                 specs,
                 config,
                 store,
-                workers=args.workers,
                 timeout=args.timeout,
-                progress=not args.no_progress,
                 unavailable=unavailable,
+                **workers,
             )
             print(
                 f"{name}: {counts['run']} run, {counts['skipped']} already done, {counts['errors']} error(s)",

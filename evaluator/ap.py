@@ -53,7 +53,9 @@ def dataset_dir(args) -> Path:
     from .world import build_dataset
 
     out = Path(args.out) / "dataset"
-    argv = ["--out", str(out), "--workers", str(args.workers), "--seed", "0"]
+    argv = ["--out", str(out), "--workers", str(args.workers), "--seed", "0", "--backend", args.backend]
+    if args.address:
+        argv += ["--address", args.address]
     if args.objects is None:
         argv += ["--split", "val"]
     else:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 
+from .backends import ON_THIS_MACHINE, Backend
 from .world import objects as world_objects
 from .world import sources
 
@@ -59,10 +60,17 @@ class ModelCache:
 
 
 def prepare(
-    specs: list[world_objects.ObjectSpec], store, workers: int = 1, timeout: float = 3600.0, progress: bool = True
+    specs: list[world_objects.ObjectSpec],
+    store,
+    workers: int = 1,
+    timeout: float = 3600.0,
+    progress: bool = True,
+    backend: Backend = ON_THIS_MACHINE,
 ) -> dict[str, str]:
     """Prepare (decompose and cache) every object not cached yet; returns {name: reason} of those
-    that could not be prepared. Cached objects are skipped; a failed one is tried again by each run."""
+    that could not be prepared. Cached objects are skipped; a failed one is tried again by each run.
+    The check reads this machine's cache: with --backend ray, give every node one shared GDN_WORLD_CACHE,
+    or trials on the other nodes decompose their objects again."""
     from .runner import run_trials
 
     todo = [
@@ -82,6 +90,7 @@ def prepare(
             progress=progress,
             timeout_flag="--prepare-timeout",
             rerun_all=True,
+            backend=backend,
         )
     records = {r["object"]: r for r in store.records(PREPARE_TASK)}
     return {

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -179,12 +178,24 @@ def record(name: str, split: str, path: Path) -> dict:
     }
 
 
-def _work(job):
+# The builder as a task of evaluator.backends.fan_out (its workers' setup, then one object per job),
+# or run in this process with one local worker.
+def setup(config: dict) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def run_trial(ctx, job) -> dict:
     return build_object(*job)
 
 
-def _init_worker():
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+def _built(ended) -> dict:
+    """The manifest record of a finished job; a worker that died under its object is that object's failure."""
+    from evaluator import backends
+
+    if ended.kind == backends.DONE:
+        return ended.value
+    spec, split = ended.job[:2]
+    return {"name": spec.name, "split": split, "reason": f"{ended.kind}: {ended.value}"}
 
 
 def build(args) -> dict:
@@ -222,12 +233,13 @@ def build(args) -> dict:
             todo.append((spec, split, str(out), params, args.seed))
     t0 = time.time()
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="objects", unit="obj", file=sys.stderr)
-    if args.workers > 1:
-        ctx = mp.get_context("spawn")  # fresh interpreters: no forked PyBullet state, env applies
-        pool = ctx.Pool(args.workers, initializer=_init_worker, maxtasksperchild=50)
-        results = pool.imap_unordered(_work, todo)
+    if args.workers > 1 or args.backend.name != "local":
+        from evaluator.backends import fan_out
+
+        pool = fan_out(todo, __name__, {}, backend=args.backend, workers=args.workers, max_jobs_per_worker=50)
+        results = map(_built, pool)
     else:
-        pool, results = None, map(_work, todo)
+        pool, results = None, (run_trial(None, job) for job in todo)  # in this process
     try:
         for res in results:
             if "reason" in res:
@@ -241,7 +253,7 @@ def build(args) -> dict:
     finally:
         bar.close()
         if pool is not None:
-            pool.terminate()
+            pool.close()  # stops the workers
     order = {spec.name: i for i, (spec, _) in enumerate(jobs)}
     wanted = set(order)
     manifest = {
@@ -262,6 +274,8 @@ def build(args) -> dict:
 
 
 def parse_args(argv=None):
+    from evaluator import backends
+
     ap = argparse.ArgumentParser(
         description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -277,7 +291,8 @@ def parse_args(argv=None):
     ap.add_argument(
         "--limit", type=int, default=None, help="at most N objects in all (train:val kept 4:1 with --split all)"
     )
-    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=1, help="parallel workers: processes, or Ray actors")
+    backends.add_backend_arguments(ap)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--views", type=int, default=N_VIEWS)
     ap.add_argument(
@@ -288,6 +303,7 @@ def parse_args(argv=None):
     args = ap.parse_args(argv)
     if args.workers < 1 or (args.limit is not None and args.limit < 1) or args.views < 1:
         ap.error("--workers, --limit and --views must be positive")
+    args.backend = backends.backend_from_args(ap, args)
     return args
 
 

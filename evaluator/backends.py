@@ -16,9 +16,10 @@ iterating) kills every worker: none outlives the run.
     local   `workers` spawned processes of this machine (not forked: PyBullet and HTTP connections do
             not survive a fork well). They ignore SIGINT and SIGTERM: the parent decides when a run stops.
     ray     `workers` Ray actors (one CPU each, spread over the nodes) of the cluster at `--address`
-            (default: RAY_ADDRESS, else a Ray instance started on this machine for the run). Every
-            node needs the project installed (`pip install .[cluster,eval]`) and the results or
-            dataset folder on a path that all of them share. Needs the `cluster` extra; the local
+            (default: RAY_ADDRESS, else a Ray instance started on this machine for the run). The
+            actors take the run's GDN_* and OMP_NUM_THREADS variables. Every node needs the project
+            installed (`pip install .[cluster,eval]`) and the results or dataset folder (and
+            GDN_WORLD_CACHE) on paths that all of them share. Needs the `cluster` extra; the local
             backend never imports Ray.
 """
 
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import multiprocessing as mp
+import os
 import signal
 import time
 import traceback
@@ -44,6 +46,9 @@ CRASH = "crash"  # the worker died while running it: Ended.value says how
 TIMEOUT = "timeout"  # it ran past `timeout` and its worker was killed
 
 _SPAWN = mp.get_context("spawn")
+# The settings a Ray actor takes from the run's environment, as a local worker inherits them: the
+# project's (GDN_WORLD_CACHE, ...) and the thread count. The rest is the node's own.
+FORWARDED_ENV = ("GDN_", "OMP_NUM_THREADS")
 
 
 class RunAborted(RuntimeError):
@@ -210,7 +215,9 @@ class _LocalPool:
 class _RayWorker(_Worker):
     def __init__(self, actor_class, task_module: str, config: dict, abort_on):
         super().__init__()
-        self.actor = actor_class.options(scheduling_strategy="SPREAD").remote(task_module, config, abort_on)
+        env = {k: v for k, v in os.environ.items() if k.startswith(FORWARDED_ENV)}
+        options = {"scheduling_strategy": "SPREAD", "runtime_env": {"env_vars": env}}
+        self.actor = actor_class.options(**options).remote(task_module, config, abort_on)
         self.pending = self.actor.start.remote()  # the answer it owes: to start, then to each job
 
     def give(self, job) -> None:

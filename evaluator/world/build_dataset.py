@@ -236,7 +236,10 @@ def build(args) -> dict:
     if args.workers > 1 or args.backend.name != "local":
         from evaluator.backends import fan_out
 
-        pool = fan_out(todo, __name__, {}, backend=args.backend, workers=args.workers, max_jobs_per_worker=50)
+        task = "evaluator.world.build_dataset"  # not __name__: that is __main__ under `python -m`
+        pool = fan_out(
+            todo, task, {}, backend=args.backend, workers=args.workers, max_jobs_per_worker=50, name="objects"
+        )
         results = map(_built, pool)
     else:
         pool, results = None, (run_trial(None, job) for job in todo)  # in this process

@@ -199,7 +199,9 @@ def main(argv=None) -> int:
     total_steps = steps_per_epoch * args.epochs
     command = shlex.join(["python", "-m", "model.train", *(sys.argv[1:] if argv is None else argv)])
     if world > 1:
-        command = f"torchrun --nproc_per_node {world} -m model.train " + shlex.join(
+        per_node = int(os.environ.get("LOCAL_WORLD_SIZE", world))  # torchrun's processes on this node
+        nodes = f"--nnodes {world // per_node} " if per_node < world else ""
+        command = f"torchrun {nodes}--nproc_per_node {per_node} -m model.train " + shlex.join(
             sys.argv[1:] if argv is None else argv
         )
     autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if args.bf16 else nullcontext

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import free_port
 
 from model import train
 from model.checkpoint import load_checkpoint
@@ -116,38 +117,44 @@ def test_cli_missing_data_and_help_as_a_user_runs_them(tmp_path):
     assert proc.returncode == 0 and "--data" in proc.stdout and "(default: 100)" in proc.stdout
 
 
-def test_two_process_ddp_run_completes(dataset_dir, tmp_path):
+@pytest.mark.parametrize("nodes", [1, 2])
+def test_two_process_ddp_run_completes(nodes, dataset_dir, tmp_path):
+    """2 processes: one torchrun of 2, or two torchrun launchers of 1 each joined as 2 "nodes" by a
+    c10d rendezvous on loopback (the README's multi-node command, both nodes on 127.0.0.1)."""
     out = tmp_path / "ddp"
     torchrun = Path(sys.executable).with_name("torchrun")
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(
-        [
-            str(torchrun),
-            "--standalone",
-            "--nproc_per_node",
-            "2",
-            "-m",
-            "model.train",
-            "--data",
-            str(dataset_dir),
-            "--out",
-            str(out),
-            "--epochs",
-            "1",
-            *TINY,
-        ],
-        capture_output=True,
-        text=True,
-        timeout=240,
-        env=env,
-        cwd=Path(__file__).resolve().parents[1],
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    # gloo on the loopback device: the two "nodes" never reach for the machine's network address
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo"}
+    train_args = ["-m", "model.train", "--data", str(dataset_dir), "--out", str(out), "--epochs", "1", *TINY]
+    if nodes == 1:
+        launchers = [[str(torchrun), "--standalone", "--nproc_per_node", "2", *train_args]]
+    else:
+        rendezvous = ["--rdzv-backend", "c10d", "--rdzv-endpoint", f"127.0.0.1:{free_port()}", "--rdzv-id", "test"]
+        node = [str(torchrun), "--nnodes", "2", "--nproc-per-node", "1", *rendezvous, "--local-addr", "127.0.0.1"]
+        launchers = [[*node, *train_args]] * 2
+    procs = [
+        subprocess.Popen(
+            argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+            cwd=Path(__file__).resolve().parents[1],
+        )
+        for argv in launchers
+    ]
+    try:
+        logs = [p.communicate(timeout=240)[0] for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert all(p.returncode == 0 for p in procs), "\n".join(log[-3000:] for log in logs)
     (record,) = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     # 8 samples per epoch over 2 processes of batch 4: one step, 8 samples.
     assert record["step"] == 1
     _, _, card, _ = load_checkpoint(out / "last")
     assert card["world_size"] == 2 and card["samples_seen"] == 8 and card["command"].startswith("torchrun")
+    assert ("--nnodes 2 --nproc_per_node 1" in card["command"]) == (nodes == 2)
 
 
 def test_init_starts_from_given_weights_and_says_so(dataset_dir, tmp_path):

@@ -77,7 +77,11 @@ def run(url: str, out: Path, trials: int, workers: int, seed: int) -> dict:
     ]
     t0 = time.perf_counter()
     subprocess.run(cmd, cwd=REPO, check=True, stdout=subprocess.DEVNULL)
-    wall = time.perf_counter() - t0
+    return figures(out, workers, time.perf_counter() - t0)
+
+
+def figures(out: Path, workers: int, wall: float) -> dict:
+    """A run's throughput from its folder and wall time (bench_cluster.py's too)."""
     records = [r for r in map(json.loads, (out / "trials.jsonl").read_text().splitlines()) if r["task"] == "single"]
     trial_s = sorted(r["timings"]["trial_s"] for r in records)
     return {

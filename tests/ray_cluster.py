@@ -5,7 +5,7 @@ Ray will not keep a node on 127.0.0.1 (it swaps in the machine's network address
 lives in a private network namespace of its own that has only a loopback device: every port Ray
 binds and dials is loopback, and nothing reaches the network. Whatever talks to the cluster (the
 driver: the evaluator or the builder with --backend ray, and the grasp service it calls) runs in
-the same namespace through `run` / `popen`. Needs root (a network namespace) and Ray; `why_not()`
+the same namespace through `run`, `popen` and `start_service`. Needs root (a network namespace) and Ray; `why_not()`
 says what is missing. `stop()` ends every process the cluster started.
 
     with RayCluster(tmp_path, node_cpus=[1, 1]) as cluster:     # a head and one worker node
@@ -121,6 +121,13 @@ class RayCluster:
             return subprocess.Popen(
                 self._in_namespace(argv), cwd=REPO, env={**self.env, **env}, stdout=out, stderr=subprocess.STDOUT
             )
+
+    def start_service(self, log: Path) -> tuple[subprocess.Popen, str]:
+        """`python -m service` (shipped checkpoint, 1 torch thread) in the namespace; (process, its URL).
+        The caller waits for it (the evaluator's --wait-ready) and stops it."""
+        port = 8000  # the namespace has no other server
+        env = {"GDN_HOST": "127.0.0.1", "GDN_PORT": str(port), "GDN_TORCH_THREADS": "1", "GDN_LOG_LEVEL": "warning"}
+        return self.popen([sys.executable, "-m", "service"], log, **env), f"http://127.0.0.1:{port}"
 
     def stop(self) -> None:
         """Stop the worker nodes, then the head; kill what is left of their process trees."""

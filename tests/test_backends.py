@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 import pybullet_data
 import pytest
-from conftest import free_port
 from ray_cluster import RayCluster, why_not
 from test_evaluator_runner import _specs
 from test_world_dataset import QUICK, make_object_folder
@@ -118,11 +117,9 @@ def test_dataset_builder_on_ray_writes_the_local_files(cluster, tmp_path, monkey
     args += sum((["--label-param", q] for q in QUICK), [])
     # Separate label caches: neither build reads labels the other made.
     monkeypatch.setenv("GDN_WORLD_CACHE", str(tmp_path / "cache-local"))
-    local = build_dataset.build(build_dataset.parse_args(["--out", str(tmp_path / "local"), *map(str, args)]))
-    # ... and the local backend's workers (processes) write what one in-process build writes.
-    argv = ["--out", str(tmp_path / "local2"), *map(str, args), "--workers", "2"]
-    local2 = build_dataset.build(build_dataset.parse_args(argv))
-    assert (local2["objects"], local2["failures"]) == (local["objects"], local["failures"])
+    # the local backend's 2 processes (the builder's in-process run: tests/test_world_dataset.py)
+    argv = ["--out", str(tmp_path / "local"), *map(str, args), "--workers", "2"]
+    local = build_dataset.build(build_dataset.parse_args(argv))
     ray_argv = [sys.executable, "-m", "evaluator.world.build_dataset", "--out", tmp_path / "ray", *args]
     ray_argv += ["--backend", "ray", "--address", cluster.address, "--workers", "2"]
     res = cluster.run(ray_argv, timeout=240, GDN_WORLD_CACHE=str(tmp_path / "cache-ray"))
@@ -132,10 +129,8 @@ def test_dataset_builder_on_ray_writes_the_local_files(cluster, tmp_path, monkey
     assert on_ray["complete"] and [f["name"] for f in on_ray["failures"]] == ["broken"]
     assert on_ray["objects"] == local["objects"] and on_ray["failures"] == local["failures"]
     for obj in local["objects"]:
-        with np.load(tmp_path / "local" / obj["file"]) as a:
-            for other in ("local2", "ray"):
-                with np.load(tmp_path / other / obj["file"]) as b:
-                    assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files), other
+        with np.load(tmp_path / "local" / obj["file"]) as a, np.load(tmp_path / "ray" / obj["file"]) as b:
+            assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files)
     # Resume: a rerun finds every object done and rebuilds none.
     stamps = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "ray" / "objects").iterdir()}
     res = cluster.run(ray_argv, timeout=240, GDN_WORLD_CACHE=str(tmp_path / "cache-ray"))
@@ -148,17 +143,9 @@ def test_single_trials_on_ray_match_local_and_survive_sigterm(cluster, tmp_path)
     objects = tmp_path / "objects"
     for name in ("002", "008", "012"):
         shutil.copytree(Path(pybullet_data.getDataPath()) / "random_urdfs" / name, objects / name)
-    port = free_port()  # free here; the service binds it in the cluster's namespace, where all are free
-    service = cluster.popen(
-        [sys.executable, "-m", "service"],
-        tmp_path / "service.log",
-        GDN_HOST="127.0.0.1",
-        GDN_PORT=str(port),
-        GDN_TORCH_THREADS="1",
-        GDN_LOG_LEVEL="warning",
-    )
+    service, url = cluster.start_service(tmp_path / "service.log")
     try:
-        common = ["single", "--url", f"http://127.0.0.1:{port}", "--seed", "5", "--objects", objects]
+        common = ["single", "--url", url, "--seed", "5", "--objects", objects]
         common += ["--trials", "4", "--workers", "2", "--no-progress", "--wait-ready", "180"]
         ray_flags = ["--backend", "ray", "--address", cluster.address]
         evaluator = [sys.executable, "-m", "evaluator", *common]

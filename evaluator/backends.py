@@ -16,11 +16,11 @@ iterating) kills every worker: none outlives the run.
     local   `workers` spawned processes of this machine (not forked: PyBullet and HTTP connections do
             not survive a fork well). They ignore SIGINT and SIGTERM: the parent decides when a run stops.
     ray     `workers` Ray actors (one CPU each, spread over the nodes) of the cluster at `--address`
-            (default: RAY_ADDRESS, else a Ray instance started on this machine for the run). The
-            actors take the run's GDN_* and OMP_NUM_THREADS variables. Every node needs the project
-            installed (`pip install .[cluster,eval]`) and the results or dataset folder (and
-            GDN_WORLD_CACHE) on paths that all of them share. Needs the `cluster` extra; the local
-            backend never imports Ray.
+            (default: RAY_ADDRESS, else the cluster this machine is a node of, else a Ray instance
+            started here for the run: ray.init's rules). The actors take the run's GDN_* and
+            OMP_NUM_THREADS variables. Every node needs the project installed (`pip install
+            .[cluster,eval]`) and the results or dataset folder (and GDN_WORLD_CACHE) on paths that
+            all of them share. Needs the `cluster` extra; the local backend never imports Ray.
 """
 
 from __future__ import annotations
@@ -86,8 +86,8 @@ def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--address",
         default=None,
-        help="the Ray cluster to use with --backend ray, HOST:PORT of its head (default: RAY_ADDRESS, else a "
-        "Ray instance started on this machine for the run)",
+        help="the Ray cluster to use with --backend ray, HOST:PORT of its head (default: RAY_ADDRESS, else the "
+        "cluster this machine is a node of, else a Ray instance started here for the run)",
     )
 
 

@@ -11,10 +11,15 @@
 #                      wheels) or `wheels` for the files in docker/wheels/
 #   GDN_TORCH_THREADS, GDN_MAX_CONCURRENT, GDN_LOG_LEVEL: service settings (service/settings.py)
 #   GDN_API_KEYS       comma-separated bearer tokens; when set, /detect* and /metrics need one
+#   GDN_QUEUE_SIZE     requests that may wait for an inference slot before a 503 (default 8)
+#
+# N replicas behind a load balancer (HAProxy, docker/Dockerfile.lb and haproxy.cfg), instead of
+# the one `service`:
+#   docker compose --profile replicas up lb        # GDN_REPLICAS (default 2), on GDN_LB_PORT (8080)
 name: gdn
 
 services:
-  service:
+  service: &service
     build:
       context: ..
       dockerfile: docker/Dockerfile
@@ -32,6 +37,7 @@ services:
       GDN_TORCH_THREADS: ${GDN_TORCH_THREADS:-0}
       GDN_MAX_CONCURRENT: ${GDN_MAX_CONCURRENT:-1}
       GDN_LOG_LEVEL: ${GDN_LOG_LEVEL:-info}
+      GDN_QUEUE_SIZE: ${GDN_QUEUE_SIZE:-8}
     healthcheck:
       # readiness: checkpoint loaded and warm-up pass done
       test:
@@ -45,6 +51,28 @@ services:
       start_period: 120s
     # the service drains in-flight requests for up to GDN_SHUTDOWN_TIMEOUT_S (30 s) on SIGTERM
     stop_grace_period: 35s
+    restart: unless-stopped
+
+  # `service` as GDN_REPLICAS replicas that publish no port: the load balancer reaches them by
+  # the name `replica` (one DNS record per container) and checks each on /v2/health/ready.
+  replica:
+    <<: *service
+    profiles: ["replicas"]
+    ports: []
+    deploy:
+      mode: replicated # (podman-compose reads replicas only with it)
+      replicas: ${GDN_REPLICAS:-2}
+
+  lb:
+    profiles: ["replicas"]
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile.lb
+    image: localhost/gdn-grasp-lb:latest
+    ports:
+      - "${GDN_LB_PORT:-8080}:8000"
+    depends_on:
+      - replica
     restart: unless-stopped
 
   eval:

@@ -2,6 +2,8 @@
 brings the compose file up, and the service in the container answers /detect.
 
 Opt-in (it takes minutes the first time and installs Podman): GDN_CONTAINER_TESTS=1, as root.
+test_replicas_behind_the_load_balancer does the same for the `replicas` profile (2 replicas behind
+HAProxy): requests reach both, a replica's 503 passes through, SIGTERM on one loses no request.
 
     GDN_CONTAINER_TESTS=1 .venv/bin/python -m pytest -m container -s tests/test_container.py
 
@@ -25,6 +27,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -359,3 +362,89 @@ def test_eval_profile_runs_against_the_service(stack: dict) -> None:
     TIMINGS["eval_single_summary"] = summary[-1]
     # trials ran (a failed grasp is the model's business; an error is the image's)
     assert summary[-1].endswith("errors 0"), proc.stdout[-3000:]
+
+
+@pytest.fixture(scope="module")
+def replicas(podman_env: dict, torch_wheel: Path):
+    """compose.yaml's `replicas` profile: 2 service replicas (1 inference slot, no queue, so an
+    overload is a replica's 503) behind the HAProxy image, up from docker/; torn down after."""
+    project = f"gdnlb{os.getpid()}"
+    port = _free_port()
+    env = {**podman_env, "GDN_TORCH_SOURCE": "wheels", "GDN_LB_PORT": str(port), "GDN_TORCH_THREADS": "1"}
+    env |= {"GDN_REPLICAS": "2", "GDN_QUEUE_SIZE": "0"}  # past 2 requests at once, a replica answers 503
+    compose = ["podman-compose", "-p", project, "-f", "compose.yaml", "--profile", "replicas"]
+    t = time.perf_counter()
+    _run([*compose, "build", "replica", "lb"], env=env, cwd=DOCKER, timeout=1500, log=STATE / "last-lb-build.log")
+    TIMINGS["replicas_build_s"] = round(time.perf_counter() - t, 1)
+    try:
+        _run([*compose, "up", "-d", "lb"], env=env, cwd=DOCKER, timeout=300)
+        yield {"env": env, "base": f"http://127.0.0.1:{port}", "project": project}
+    finally:
+        for name in ("lb_1", "replica_1", "replica_2"):
+            logs = _run(["podman", "logs", "--tail", "200", f"{project}_{name}"], env=env, check=False)
+            (STATE / f"last-{name}.log").write_text(logs.stdout + logs.stderr)
+        _run([*compose, "down", "-t", "0", "-v"], env=env, cwd=DOCKER, timeout=300, check=False)
+        _report()
+
+
+def test_replicas_behind_the_load_balancer(replicas: dict) -> None:
+    """Requests reach both replicas; a replica's 503 passes through; SIGTERM on one loses none."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import httpx
+
+    base, env = replicas["base"], replicas["env"]
+    body = {"points": _box_cloud(1024).tolist(), "top_k": 5}
+    # Both replicas ready: the balancer's readiness answers come from two servers.
+    served: set[str] = set()
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    while len(served) < 2 and time.monotonic() < deadline:
+        try:
+            r = httpx.get(f"{base}/v2/health/ready", timeout=5)
+            if r.status_code == 200:
+                served.add(r.headers["x-served-by"])
+        except httpx.TransportError:
+            pass
+        time.sleep(0.5)
+    assert len(served) == 2, f"ready replicas seen through the balancer: {served}"
+
+    with httpx.Client(base_url=base, timeout=120) as http:
+        answers = [http.post("/detect", json=body) for _ in range(6)]
+    assert all(r.status_code == 200 and r.json()["grasps"] for r in answers), [r.status_code for r in answers]
+    assert len({r.headers["x-served-by"] for r in answers}) == 2, "one replica took every request"
+
+    # More requests at once than the 2 inference slots: a replica's own 503 + Retry-After reaches
+    # the client (X-Served-By: a replica answered it, not the balancer).
+    with ThreadPoolExecutor(6) as pool:
+        burst = list(pool.map(lambda _: httpx.post(f"{base}/detect", json=body, timeout=120), range(6)))
+    refused = [r for r in burst if r.status_code == 503]
+    assert refused and all(r.headers.get("retry-after") and r.headers.get("x-served-by") for r in refused)
+    assert all(r.status_code in (200, 503) for r in burst), [r.status_code for r in burst]
+
+    # SIGTERM on one replica (podman stop) while requests keep coming, one at a time: none is lost.
+    statuses: list[int] = []
+    enough = threading.Event()
+
+    def keep_asking() -> None:
+        with httpx.Client(base_url=base, timeout=120) as http:
+            while not enough.is_set():
+                statuses.append(http.post("/detect", json=body).status_code)
+
+    with ThreadPoolExecutor(1) as pool:
+        asking = pool.submit(keep_asking)
+        time.sleep(1.0)
+        t = time.perf_counter()
+        _run(["podman", "stop", "-t", "35", f"{replicas['project']}_replica_1"], env=env, timeout=120)
+        TIMINGS["replica_sigterm_stop_s"] = round(time.perf_counter() - t, 1)
+        n_at_stop = len(statuses)
+        deadline = time.monotonic() + 120
+        while len(statuses) < n_at_stop + 3 and not asking.done() and time.monotonic() < deadline:
+            time.sleep(0.2)  # a few more once it is gone
+        enough.set()
+        asking.result(timeout=300)
+    TIMINGS["requests_across_the_stop"] = len(statuses)
+    assert statuses and all(s == 200 for s in statuses), statuses
+    assert len(statuses) > n_at_stop, "no request after the replica stopped"
+    with httpx.Client(base_url=base, timeout=120) as http:
+        after = [http.post("/detect", json=body) for _ in range(3)]
+    assert all(r.status_code == 200 for r in after) and len({r.headers["x-served-by"] for r in after}) == 1

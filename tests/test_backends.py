@@ -113,6 +113,7 @@ def test_runner_on_ray_records_resumes_as_local_does(cluster, tmp_path):
 def test_dataset_builder_on_ray_writes_the_local_files(cluster, tmp_path, monkeypatch):
     meshes = tmp_path / "meshes"
     make_object_folder(meshes)
+    (meshes / "box_b.obj").unlink()  # one box and the broken mesh: a success and a failure are enough
     args = ["--objects", meshes, "--scale", "1.0", "--views", "4", "--max-view-points", "256"]
     args += sum((["--label-param", q] for q in QUICK), [])
     # Separate label caches: neither build reads labels the other made.

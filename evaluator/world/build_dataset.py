@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -180,27 +179,51 @@ def record(name: str, split: str, path: Path) -> dict:
     }
 
 
-def _call(job):
-    fn, job_args = job
-    return fn(*job_args)
-
-
-def _init_worker():
+# The builder as a task of evaluator.backends.fan_out: its workers' setup, then one job each, a
+# job being ("object", build_object's arguments) or ("scene", build_scene's).
+def setup(config: dict) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
-def _fan_out(fn, jobs: list[tuple], workers: int, desc: str, total: int, failures: dict, ffile: Path):
-    """Runs fn(*job) for every job (in `workers` processes when > 1) and yields each finished
-    record; a failure ({"reason"}) goes into `failures` and failures.jsonl as it comes instead."""
+def run_trial(ctx, job) -> dict:
+    from .scene_dataset import build_scene
+
+    kind, job_args = job
+    return (build_object if kind == "object" else build_scene)(*job_args)
+
+
+def _built(ended) -> dict:
+    """The record of a finished job; a worker that died under its job is that job's failure."""
+    from evaluator import backends
+
+    from .scene_dataset import scene_name, scene_split
+
+    if ended.kind == backends.DONE:
+        return ended.value
+    kind, job_args = ended.job
+    if kind == "object":
+        name, split = job_args[0].name, job_args[1]
+    else:
+        name, split = scene_name(job_args[0]), scene_split(job_args[0])
+    return {"name": name, "split": split, "reason": f"{ended.kind}: {ended.value}"}
+
+
+def _fan_out(kind: str, jobs: list[tuple], args, total: int, failures: dict, ffile: Path):
+    """Runs the jobs of one kind ("object", "scene") on --workers workers of --backend and yields
+    each finished record; a failure ({"reason"}) goes into `failures` and failures.jsonl as it comes."""
     from tqdm import tqdm
 
-    bar = tqdm(total=total, initial=total - len(jobs), desc=desc, unit="item", file=sys.stderr)
-    if workers > 1 and jobs:
-        ctx = mp.get_context("spawn")  # fresh interpreters: no forked PyBullet state, env applies
-        pool = ctx.Pool(workers, initializer=_init_worker, maxtasksperchild=50)
-        results = pool.imap_unordered(_call, [(fn, j) for j in jobs])
+    desc = f"{kind}s"
+    bar = tqdm(total=total, initial=total - len(jobs), desc=desc, unit=kind, file=sys.stderr)
+    work = [(kind, j) for j in jobs]
+    if work and (args.workers > 1 or args.backend.name != "local"):
+        from evaluator.backends import fan_out
+
+        task = "evaluator.world.build_dataset"  # not __name__: that is __main__ under `python -m`
+        pool = fan_out(work, task, {}, backend=args.backend, workers=args.workers, max_jobs_per_worker=50, name=desc)
+        results = map(_built, pool)
     else:
-        pool, results = None, (fn(*j) for j in jobs)
+        pool, results = None, (run_trial(None, w) for w in work)  # in this process
     try:
         for res in results:
             if "reason" in res:
@@ -214,7 +237,7 @@ def _fan_out(fn, jobs: list[tuple], workers: int, desc: str, total: int, failure
     finally:
         bar.close()
         if pool is not None:
-            pool.terminate()
+            pool.close()  # stops the workers
 
 
 def scene_jobs(args, jobs, done: dict, failures: dict, out: Path, params: dict) -> tuple[list, dict, list]:
@@ -286,7 +309,7 @@ def build(args) -> dict:
         elif spec.name not in failures:
             todo.append((spec, split, str(out), params, args.seed))
     t0 = time.time()
-    for res in _fan_out(build_object, todo, args.workers, "objects", len(jobs), failures, ffile):
+    for res in _fan_out("object", todo, args, len(jobs), failures, ffile):
         done[res["name"]] = res
     order = {spec.name: i for i, (spec, _) in enumerate(jobs)}
     wanted = set(order)
@@ -294,11 +317,9 @@ def build(args) -> dict:
     # Scenes draw from the built objects, so they wait until every object is done or failed.
     scenes, scenes_wanted = {}, []
     if args.scenes and objects_complete:
-        from .scene_dataset import build_scene
-
         (out / "scenes").mkdir(exist_ok=True)
         stodo, scenes, scenes_wanted = scene_jobs(args, jobs, done, failures, out, params)
-        for res in _fan_out(build_scene, stodo, args.workers, "scenes", len(scenes_wanted), failures, ffile):
+        for res in _fan_out("scene", stodo, args, len(scenes_wanted), failures, ffile):
             scenes[res["name"]] = scene_record(res["name"], res["split"], out / res["file"])
     wanted |= set(scenes_wanted)
     manifest = {
@@ -320,6 +341,8 @@ def build(args) -> dict:
 
 
 def parse_args(argv=None):
+    from evaluator import backends
+
     ap = argparse.ArgumentParser(
         description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -342,7 +365,8 @@ def parse_args(argv=None):
         help="clutter scenes of 2-10 built objects in the tray, every fifth one val "
         "(evaluator/world/scene_dataset.py); built once every object is done",
     )
-    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=1, help="parallel workers: processes, or Ray actors")
+    backends.add_backend_arguments(ap)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--views", type=int, default=N_VIEWS)
     ap.add_argument(
@@ -355,6 +379,7 @@ def parse_args(argv=None):
         ap.error("--workers, --limit and --views must be positive")
     if args.scenes < 0:
         ap.error("--scenes must be 0 or more")
+    args.backend = backends.backend_from_args(ap, args)
     return args
 
 

@@ -225,6 +225,8 @@ class ObjectModel:
             nrm = np.concatenate([nrm, self.mesh.face_normals[fi[keep]]])
             if len(pts) >= n:
                 break
+        if len(pts) == 0:  # e.g. a mesh whose faces all lie inside its own convex pieces
+            raise BrokenMeshError(f"{self.name}: no outer surface (every sampled point lies inside a convex piece)")
         return pts[:n], nrm[:n]
 
 

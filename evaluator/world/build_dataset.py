@@ -1,6 +1,7 @@
 """The dataset builder: labelled grasps and rendered views per object, in the docs/contracts.md format.
 
-    python -m evaluator.world.build_dataset --out datasets/random_urdfs_full --split all --workers 2   (= make dataset)
+    python -m evaluator.world.build_dataset --out datasets/mixed_v5 --objects random_urdfs:150+household:150
+        --scenes 200 --workers 2   (= make dataset)
     python -m evaluator.world.build_dataset --out DIR --objects my_meshes/ --scale 0.001 --split all
 
 Per object (seeded by --seed and the object's name, so any subset gives the same files):
@@ -8,7 +9,9 @@ load and check the mesh -> drop it on the table and let it rest -> label grasps 
 and judge them in physics (labels.object_labels, labels.LabelParams; cached per object) -> render
 20 depth views around it -> objects/NAME.npz (tmp file + rename).
 
-Resumable: an object whose .npz exists is skipped; a broken mesh is recorded (failures.jsonl)
+Then, with --scenes N, N clutter scenes of the built objects (evaluator/world/scene_dataset.py).
+
+Resumable: an object (or scene) whose .npz exists is skipped; a broken mesh is recorded (failures.jsonl)
 with its reason and the build goes on. manifest.json is written last, with "complete": true,
 once every requested object is done or recorded as failed. A folder built with other parameters
 is refused (build_params.json), so one folder never mixes two settings.

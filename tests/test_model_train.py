@@ -131,7 +131,9 @@ def test_two_process_ddp_run_completes(nodes, dataset_dir, tmp_path):
     else:
         rendezvous = ["--rdzv-backend", "c10d", "--rdzv-endpoint", f"127.0.0.1:{free_port()}", "--rdzv-id", "test"]
         node = [str(torchrun), "--nnodes", "2", "--nproc-per-node", "1", *rendezvous, "--local-addr", "127.0.0.1"]
-        launchers = [[*node, *train_args]] * 2
+        # Both "nodes" have the endpoint's address, so each would try to host the rendezvous store;
+        # say which one does, as the endpoint's host alone would on real machines (a race otherwise).
+        launchers = [[*node, "--rdzv-conf", f"is_host={host}", *train_args] for host in ("true", "false")]
     procs = [
         subprocess.Popen(
             argv,

@@ -2,7 +2,8 @@
 after rounding, across refactorings of the service and the Detector.
 
 The hashes were computed with the code of 2026-12-16 (before the service and Detector were
-restructured for issues 11 and 14) and the shipped checkpoint. They move, on purpose, only when
+restructured for issues 11 and 14) and recomputed, unchanged code, for the shipped checkpoint
+d2f2f3b8 (the fine-tune on household shapes and clutter scenes). They move, on purpose, only when
 the model changes (retraining, a new shipped checkpoint) or when the clouds change (the box scene
 in conftest, other world changes); then recompute them with `PIN_PRINT=1 pytest -s` on this file
 and say why in the commit. Any other change that moves them changed the results.
@@ -42,11 +43,11 @@ CASES = [
 ]
 
 PINS = {
-    "default": "8648142b59d472f4ccab3e2e88205fb019356856117264fcacb36f68e782274d",
-    "collision": "bc0f3f23f097dd679627fddcd107817f4794003a7c8c025b258b3cc39815d9cc",
-    "crop": "8eddfbbfd06e4dd682aa52e6d8facca7737faa85dfd7771babb1e286bf3caf25",
-    "max_opening": "3b62f325eebb5698be9f2f83860d96555829379eeb905ed7e5e1e5680a8c9eac",
-    "everything": "37a4dbe36cc39b7b1c833ca35957ef839ccb6da0b2430844926fb2f52f3ec84b",
+    "default": "9d81f9b12b7d0ac96aa3e94f9910e2f7a70c425a182996cb0aa1d61c10cc8351",
+    "collision": "7671d04f29cf8e610ae2bc250d964a10fb61cf542bb578d4941f2c1a02f3baf9",
+    "crop": "4b2830c4a541500b67803bc9ddc2ea896d737bf1e9408d4f5d74034ddfd893da",
+    "max_opening": "96f1a7686f51a4ac27fde4494670def22f1c63bd3a7db649b5d7ea6004d52093",
+    "everything": "ae95f5196314c089e7a58bf4156e23faeb7dbe5d2feea1e0988a4a6655a19bc3",
 }
 
 

@@ -88,12 +88,18 @@ def make_table(client: int) -> int:
     return table
 
 
-def make_tray(client: int) -> int:
-    """Four static walls around the tray's inner area, one compound body standing on the table."""
+def tray_walls() -> tuple[list, list]:
+    """(centres, half extents) of the tray's four wall boxes, world frame."""
     h, t, inner = TRAY_WALL_HEIGHT, TRAY_WALL_THICKNESS, TRAY_INNER_HALF
     long_half, mid = inner + t, inner + t / 2  # walls along x span the corners
     halves = [[long_half, t / 2, h / 2], [long_half, t / 2, h / 2], [t / 2, inner, h / 2], [t / 2, inner, h / 2]]
     centres = [[0, mid, h / 2], [0, -mid, h / 2], [mid, 0, h / 2], [-mid, 0, h / 2]]
+    return centres, halves
+
+
+def make_tray(client: int) -> int:
+    """Four static walls around the tray's inner area, one compound body standing on the table."""
+    centres, halves = tray_walls()
     kw = {"shapeTypes": [p.GEOM_BOX] * 4, "halfExtents": halves, "physicsClientId": client}
     col = p.createCollisionShapeArray(collisionFramePositions=centres, **kw)
     vis = p.createVisualShapeArray(visualFramePositions=centres, rgbaColors=[[0.45, 0.45, 0.5, 1]] * 4, **kw)

@@ -55,19 +55,11 @@ def scene_members(index: int, names: list[str], seed: int) -> list[str]:
 
 
 def tray_points(spacing: float = TRAY_POINT_SPACING) -> np.ndarray:
-    """Points on every face of the tray's four walls (scene.make_tray's boxes), `spacing` apart."""
+    """Points on every face of the tray's four walls (scene.tray_walls), `spacing` apart."""
     from . import scene
 
-    h, t, inner = scene.TRAY_WALL_HEIGHT, scene.TRAY_WALL_THICKNESS, scene.TRAY_INNER_HALF
-    long_half, mid = inner + t, inner + t / 2
-    boxes = [
-        ((0, mid, h / 2), (long_half, t / 2, h / 2)),
-        ((0, -mid, h / 2), (long_half, t / 2, h / 2)),
-        ((mid, 0, h / 2), (t / 2, inner, h / 2)),
-        ((-mid, 0, h / 2), (t / 2, inner, h / 2)),
-    ]
     out = []
-    for centre, half in boxes:
+    for centre, half in zip(*scene.tray_walls()):
         axes = [np.linspace(-a, a, max(2, int(np.ceil(2 * a / spacing)) + 1)) for a in half]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
         on_face = np.any(np.isclose(np.abs(grid), half), axis=1)

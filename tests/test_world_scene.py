@@ -158,6 +158,18 @@ def test_concave_mesh_is_decomposed_so_its_hole_stays_open(tmp_path, monkeypatch
     assert z < 0.012, "the ball fell through the hole onto the table"
 
 
+def test_a_mesh_whose_faces_all_lie_inside_its_pieces_has_no_surface_to_sample():
+    import trimesh
+
+    # The held-out toy cylinder did this: its convex pieces swallow every face of its mesh.
+    inner = trimesh.creation.box([0.02, 0.02, 0.02])
+    outer = trimesh.creation.box([0.04, 0.04, 0.04]).vertices
+    spec = objects.ObjectSpec("swallowed", "swallowed.obj", 1.0)
+    model = objects.ObjectModel(spec, inner, [outer], "unused.obj", "unused.obj")
+    with pytest.raises(objects.BrokenMeshError, match="swallowed: no outer surface"):
+        model.sample_surface(100, seed=0)
+
+
 def test_a_broken_urdf_in_a_folder_fails_only_its_own_object(tmp_path):
     import trimesh
 

@@ -16,7 +16,8 @@ function h(f_i, f_j - f_i) reparameterised, so the per-point products are comput
 and only gathered per edge (k times cheaper than an MLP per edge); norm and activation are applied
 after the max, which is the same thing for a positive norm scale and again k times cheaper.
 The neighbour graph is in xyz (static), not in feature space: cheaper, and the paper's point
-levels are spatial. On CPU it is found with scipy's k-d tree, elsewhere by dense distances.
+levels are spatial. On CPU it is found with scipy's k-d tree, elsewhere by dense distances; a
+graph contained in one already searched is taken from it (PrefixNeighbours: 3 searches, not 6).
 `extractor="pointnet"` drops the W_i f_i term: a PointNet++ set abstraction (shared MLP over
 neighbours' features and relative positions, max-pooled), the backbone ablation.
 """
@@ -103,22 +104,28 @@ def named_config(name: str, **overrides) -> NetConfig:
     return replace(CONFIGS[name], **overrides)
 
 
-def knn(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor:
-    """(B, Q, 3), (B, S, 3) -> (B, Q, k) indices of the k nearest source points (no grad)."""
+def knn(query: torch.Tensor, source: torch.Tensor, k: int, distances: bool = False):
+    """(B, Q, 3), (B, S, 3) -> (B, Q, k) indices of the k nearest source points (no grad). With
+    `distances`: (indices, their squared distances nearest first), distances None where the search
+    does not sort them (the dense one)."""
     k = min(k, source.shape[1])
     if query.device.type == "cpu":
-        return knn_kdtree(query, source, k)
-    return knn_dense(query, source, k)
+        return knn_kdtree(query, source, k, distances)
+    index = knn_dense(query, source, k)
+    return (index, None) if distances else index
 
 
-def knn_kdtree(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor:
+def knn_kdtree(query: torch.Tensor, source: torch.Tensor, k: int, distances: bool = False):
     # On CPU a k-d tree visits O(k log S) points per query; the dense distances and their top-k
     # touch all S of them and were half of the forward pass.
     q = query.detach().float().numpy()
     s = source.detach().float().numpy()
     workers = torch.get_num_threads()
-    index = [cKDTree(s_b).query(q_b, k=k, workers=workers)[1].reshape(len(q_b), k) for q_b, s_b in zip(q, s)]
-    return torch.from_numpy(np.stack(index).astype(np.int64, copy=False))
+    found = [cKDTree(s_b).query(q_b, k=k, workers=workers) for q_b, s_b in zip(q, s)]
+    index = torch.from_numpy(np.stack([i.reshape(len(q_b), k) for (_, i), q_b in zip(found, q)]).astype(np.int64))
+    if not distances:
+        return index
+    return index, np.stack([d.reshape(len(q_b), k) for (d, _), q_b in zip(found, q)])
 
 
 def knn_dense(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor:
@@ -129,11 +136,41 @@ def knn_dense(query: torch.Tensor, source: torch.Tensor, k: int) -> torch.Tensor
         return d.topk(k, dim=-1, largest=False, sorted=False).indices
 
 
+class PrefixNeighbours:
+    """The k nearest neighbours of the first q points among the first s points of one cloud (B, N, 3),
+    each search run once per forward pass.
+
+    Every level is a prefix of the cloud, so most graphs the network asks for are contained in one
+    it already has: each query point is searched on its own, so the neighbours of the first q points
+    are the first q rows of a graph over q' >= q queries (same s, k); and the k nearest are the
+    first k of a nearest-first search for k' > k wherever the k-th and (k+1)-th distances differ
+    (the set is then unique: where any row has a tie there, the search is run instead).
+    """
+
+    def __init__(self, points: torch.Tensor):
+        self.points = points
+        self.found: dict[int, list] = {}  # source size -> [(queries, k, index, distances or None)]
+
+    def __call__(self, q: int, s: int, k: int) -> torch.Tensor:
+        k = min(k, s)
+        for q_had, k_had, index, dist in self.found.get(s, ()):
+            if q_had < q:
+                continue
+            if k_had == k:
+                return index[:, :q]
+            if k_had > k and dist is not None and not (dist[:, :q, k - 1] == dist[:, :q, k]).any():
+                return index[:, :q, :k]
+        index, dist = knn(self.points[:, :q], self.points[:, :s], k, distances=True)
+        self.found.setdefault(s, []).append((q, k, index, dist))
+        return index
+
+
 def gather(features: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """(B, S, C) features, (B, Q, k) indices -> (B, Q, k, C)."""
     b, s, c = features.shape
-    flat = index + torch.arange(b, device=index.device).view(b, 1, 1) * s
-    return features.reshape(b * s, c)[flat]
+    flat = index if b == 1 else index + torch.arange(b, device=index.device).view(b, 1, 1) * s
+    # index_select of rows: what advanced indexing gives, about 4x faster on CPU.
+    return features.reshape(b * s, c).index_select(0, flat.reshape(-1)).view(*index.shape, c)
 
 
 def max_over_neighbours(features: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -210,20 +247,19 @@ class GDN(nn.Module):
             raise ValueError(f"need at least {cfg.subsample[0]} points, got {points.shape[1]}")
         n_prev = points.shape[1]
         feats = points
+        neighbours = PrefixNeighbours(points)
         levels = (n_prev, *cfg.subsample[:-1])
         for block, k, n in zip(self.blocks, cfg.ks, levels):
             p_src, p_dst = points[:, :n_prev], points[:, :n]
-            index = knn(p_dst, p_src, k)
-            feats = block[0](feats, p_src, p_dst, index, feats[:, :n])
+            feats = block[0](feats, p_src, p_dst, neighbours(n, n_prev, k), feats[:, :n])
             if len(block) > 1:
-                if n != n_prev:  # the first block runs within its own level: same graph
-                    index = knn(p_dst, p_dst, k)
+                index = neighbours(n, n, k)  # the first block runs within its own level: the same graph
                 for layer in block[1:]:
                     feats = layer(feats, p_dst, p_dst, index, feats)
             n_prev = n
         m = cfg.subsample[-1]
         # Subsample(M): each grasp point pools the features of its neighbours in the last level.
-        local = max_over_neighbours(feats, knn(points[:, :m], points[:, :n_prev], cfg.ks[-1]))
+        local = max_over_neighbours(feats, neighbours(m, n_prev, cfg.ks[-1]))
         glob = feats.max(dim=1, keepdim=True).values.expand(-1, m, -1)
         out = self.out(self.head(torch.cat([local, glob], dim=-1)))
         ny, nz = cfg.out_grid

@@ -213,6 +213,47 @@ def test_kdtree_neighbours_are_the_dense_search_neighbours():
     assert knn(query, source, 600).shape == (2, 120, 500)
 
 
+def test_prefix_neighbours_give_the_graphs_a_fresh_search_gives():
+    """GDN.forward reuses neighbour searches (PrefixNeighbours): every graph it hands out holds the
+    neighbours a search of its own finds, also where a reused wider search has ties at the k-th
+    distance (a grid: there it searches again and hands out exactly the fresh search's graph)."""
+    from model.network import PrefixNeighbours
+
+    gen = torch.Generator().manual_seed(4)
+    grid = torch.stack(torch.meshgrid(*[torch.arange(8.0)] * 3, indexing="ij"), -1).reshape(1, -1, 3)
+    grid = grid[:, torch.randperm(grid.shape[1], generator=gen)] * 0.01
+    calls = ((256, 512, 8), (128, 512, 4), (128, 256, 8), (128, 128, 8), (64, 128, 8), (64, 64, 8), (16, 64, 8))
+    for cloud in (torch.rand(2, 512, 3, generator=gen) * 0.1, grid):
+        neighbours = PrefixNeighbours(cloud)
+        # The tiny config's calls in GDN.forward's order, with a narrower k over the input level.
+        for q, s, k in calls:
+            fresh = knn(cloud[:, :q], cloud[:, :s], k)
+            got = neighbours(q, s, k)
+            assert got.shape == fresh.shape
+            assert torch.equal(got.sort(-1).values, fresh.sort(-1).values), (q, s, k)
+        if cloud is not grid:
+            assert sum(map(len, neighbours.found.values())) == 4, "3 of the 7 graphs are parts of earlier ones"
+    ties = PrefixNeighbours(grid)
+    ties(512, 512, 20)
+    assert torch.equal(ties(256, 512, 6), knn(grid[:, :256], grid, 6)), "ties at the 6th distance: searched again"
+    assert len(ties.found[512]) == 2
+
+
+def test_forward_with_reused_neighbours_equals_fresh_searches(monkeypatch):
+    from model import network
+
+    torch.manual_seed(0)
+    model = GDN(named_config("tiny")).eval()
+    x = torch.randn(2, 256, 3) * 0.05
+    with torch.inference_mode():
+        reused = model(x)
+        monkeypatch.setattr(
+            network.PrefixNeighbours, "__call__", lambda self, q, s, k: knn(self.points[:, :q], self.points[:, :s], k)
+        )
+        fresh = model(x)
+    assert torch.equal(reused, fresh)
+
+
 @pytest.mark.parametrize("max_opening", [None, 0.05])
 def test_selection_equals_its_definition_with_the_previous_implementation(detector, max_opening):
     """Detector._select (block-wise NMS, the collision test only on the survivors it needs, one k-d
@@ -270,7 +311,12 @@ def test_the_gpu_paths_dense_neighbour_search_gives_the_cpu_grasps(monkeypatch):
     pts = box_scene(3000, seed=7)
     options = {"top_k": 10, "collision_check": True}
     tree = shipped.detect(pts, **options).grasps
-    monkeypatch.setattr(network, "knn", network.knn_dense)
+
+    def dense(query, source, k, distances=False):
+        index = network.knn_dense(query, source, min(k, source.shape[1]))
+        return (index, None) if distances else index
+
+    monkeypatch.setattr(network, "knn", dense)
     dense = shipped.detect(pts, **options).grasps
     assert_same_grasps(tree, dense, atol=1e-5)
 

@@ -19,12 +19,18 @@ def euler_to_matrix_torch(rx: torch.Tensor, ry: torch.Tensor, rz: torch.Tensor) 
     Kept in torch because the rotation loss is taken through it; tests check it against numpy.
     """
     cx, sx, cy, sy, cz, sz = torch.cos(rx), torch.sin(rx), torch.cos(ry), torch.sin(ry), torch.cos(rz), torch.sin(rz)
-    rows = [
-        torch.stack([cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx], -1),
-        torch.stack([sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx], -1),
-        torch.stack([-sy, cy * sx, cy * cx], -1),
+    entries = [
+        *(cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx),
+        *(sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx),
+        *(-sy, cy * sx, cy * cx),
     ]
-    return torch.stack(rows, -2)
+    # Written into one tensor (autograd tracks the slice copies): stacking rows, then the rows,
+    # took most of decode_volume's time.
+    shape = torch.broadcast_shapes(rx.shape, ry.shape, rz.shape)
+    out = cx.new_empty((*shape, 3, 3))
+    for n, entry in enumerate(entries):
+        out[..., n // 3, n % 3] = entry
+    return out
 
 
 def decode_rotation(

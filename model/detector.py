@@ -372,8 +372,12 @@ class Detector:
         as soon as top_k pass: no over-fetch factor, no fewer than top_k when that many pass among
         the MAX_SEARCH best, and no work on the candidates after the last one needed.
         """
-        finite = np.isfinite(cand.position).all(1) & np.isfinite(cand.rotation).all((1, 2)) & np.isfinite(cand.score)
-        if not finite.all():
+        # Whole arrays first: a reduction per row costs ~1.5 ms for 38,400 candidates, and is only
+        # needed to find the bad ones.
+        if not all(np.isfinite(a).all() for a in (cand.position, cand.rotation, cand.score)):
+            finite = (
+                np.isfinite(cand.position).all(1) & np.isfinite(cand.rotation).all((1, 2)) & np.isfinite(cand.score)
+            )
             log.warning("dropped %d non-finite grasp candidates from the network", int((~finite).sum()))
             cand = cand[np.flatnonzero(finite)]
         if max_opening is None and cloud is None:

@@ -106,7 +106,7 @@ def named_config(name: str, **overrides) -> NetConfig:
 
 def knn(query: torch.Tensor, source: torch.Tensor, k: int, distances: bool = False):
     """(B, Q, 3), (B, S, 3) -> (B, Q, k) indices of the k nearest source points (no grad). With
-    `distances`: (indices, their squared distances nearest first), distances None where the search
+    `distances`: (indices, their distances, nearest first), distances None where the search
     does not sort them (the dense one)."""
     k = min(k, source.shape[1])
     if query.device.type == "cpu":

@@ -213,6 +213,29 @@ def test_kdtree_neighbours_are_the_dense_search_neighbours():
     assert knn(query, source, 600).shape == (2, 120, 500)
 
 
+@pytest.mark.parametrize("field", ["position", "rotation", "score"])
+def test_non_finite_candidates_are_dropped_before_selection(detector, field, caplog):
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(6)
+    n = 300
+    net_points = rng.normal(0, 0.05, (2048, 3))
+    cand = Grasps(rng.normal(0, 0.05, (n, 3)), Rotation.random(n, random_state=6).as_matrix(), 0.08, rng.random(n))
+    broken = cand[np.arange(n)]
+    bad = [3, 50, 299]
+    getattr(broken, field)[bad] = np.inf if field == "score" else np.nan
+    frame = (np.eye(3), np.zeros(3))
+    for cloud, max_opening in ((None, None), (net_points, 0.06)):
+        got, _ = detector._select(broken, net_points, frame, cloud, 20, max_opening, None, 0.02, 30.0)
+        expected, _ = detector._select(
+            cand[np.setdiff1d(np.arange(n), bad)], net_points, frame, cloud, 20, max_opening, None, 0.02, 30.0
+        )
+        assert len(got) == len(expected) > 0
+        for key in ("position", "rotation", "width", "score"):
+            np.testing.assert_array_equal(getattr(got, key), getattr(expected, key))
+    assert "dropped 3 non-finite grasp candidates" in caplog.text
+
+
 def test_prefix_neighbours_give_the_graphs_a_fresh_search_gives():
     """GDN.forward reuses neighbour searches (PrefixNeighbours): every graph it hands out holds the
     neighbours a search of its own finds, also where a reused wider search has ties at the k-th

@@ -62,9 +62,12 @@ def find_plane(
         usable &= normals @ up >= np.cos(np.radians(max_tilt_deg))
     offsets = -np.einsum("ij,ij->i", normals, a)
     counts = np.full(iterations, -1)
+    # Planes × points, so that each plane's count runs along a contiguous row (counting down
+    # columns took 1.7 times as long); the same products, so the same counts.
+    scored_t = np.ascontiguousarray(scored.T)
     for lo in range(0, iterations, PLANES_PER_PASS):  # bounded scratch: sample × PLANES_PER_PASS
         hi = min(iterations, lo + PLANES_PER_PASS)
-        counts[lo:hi] = np.count_nonzero(np.abs(scored @ normals[lo:hi].T + offsets[lo:hi]) < distance, axis=0)
+        counts[lo:hi] = np.count_nonzero(np.abs(normals[lo:hi] @ scored_t + offsets[lo:hi, None]) < distance, axis=1)
     counts[~usable] = -1
     pick = int(np.argmax(counts))
     if counts[pick] < 3:

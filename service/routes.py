@@ -46,6 +46,9 @@ from .schemas import (
 from .state import ServiceState
 
 MODEL_NAME = "gdn"
+# A response of at most this many grasps is encoded on the event loop (~0.5 ms for 20): handing it
+# to a worker thread and back cost more than that on a busy machine (0.6 ms per request measured).
+INLINE_ENCODE_GRASPS = 20
 
 router = APIRouter()
 
@@ -164,8 +167,8 @@ async def _run(request: Request, accepted: tuple[str, ...], parse, batch: bool, 
 
 def json_response(model: type[BaseModel], payload: dict) -> Response:
     """The response FastAPI would build for `payload` with response_model=`model` (validated, dumped by
-    alias, compact JSON: the same bytes), for a worker thread. FastAPI does this on the event loop for an
-    async endpoint: ~190 ms for a batch of 16 clouds of 100 grasps (2 MB)."""
+    alias, compact JSON: the same bytes), for a worker thread unless small (INLINE_ENCODE_GRASPS). FastAPI
+    does this on the event loop for an async endpoint: ~190 ms for a batch of 16 clouds of 100 grasps (2 MB)."""
     content = model.model_validate(payload).model_dump(mode="json", by_alias=True)
     return Response(compact_json(content).encode("utf-8"), media_type="application/json")
 
@@ -197,7 +200,10 @@ async def detect(request: Request, options: Annotated[QueryOptions, Query()]):
     head, results = await _run(
         request, (JSON, RAW, NPY, PLY, PCD, PNG), functools.partial(parse_detect, query=options), False, options
     )
-    return await run_in_threadpool(json_response, DetectResponse, {**head, **results[0]})
+    payload = {**head, **results[0]}
+    if len(payload["grasps"]) <= INLINE_ENCODE_GRASPS:
+        return json_response(DetectResponse, payload)
+    return await run_in_threadpool(json_response, DetectResponse, payload)
 
 
 def _parse_batch(kind: str, body, limits):

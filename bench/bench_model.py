@@ -9,6 +9,9 @@
   network is the same configuration with every level scaled by N / 2048 (a model built for
   N-point inputs); the Detector instead resamples any cloud to its model's input size, and its
   end-to-end figures follow;
+- where a batch-1 forward of 2048 points spends its time: torch's ops by self time (torch.profiler,
+  whose overhead inflates every op alike, so read the shares) and the rest of the profiled wall
+  time, which is the k-d tree searches (numpy) and Python;
 - neighbour search: scipy's k-d tree (what CPU runs) against the dense distance top-k (what a GPU
   runs), per level, and their ratio in the same run;
 - Detector: preprocess / network / decode + NMS per call at each cloud size, and decode + NMS as
@@ -54,6 +57,45 @@ def matmul_peak(dtype, repeats: int) -> float:
     return 2 * 2048**3 / timed(lambda: a @ b, repeats) / 1e9
 
 
+def forward_shares(model: GDN, x: torch.Tensor, repeats: int, top: int = 8) -> None:
+    """Print where a forward pass's time goes: the neighbour searches (model.network.knn, timed by a
+    wrapper for the duration) against the whole pass, both without the profiler; then torch's ops
+    by self time, as shares of the time in them (torch.profiler inflates each op's dispatch alike)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from model import network
+
+    plain_knn, searches = network.knn, []
+
+    def timed_knn(*args, **kwargs):
+        t = time.perf_counter()
+        out = plain_knn(*args, **kwargs)
+        searches.append(time.perf_counter() - t)
+        return out
+
+    with torch.inference_mode():
+        wall = timed(lambda: model(x), repeats)
+        network.knn, per_pass = timed_knn, []
+        try:
+            for _ in range(repeats):
+                searches.clear()
+                model(x)
+                per_pass.append(sum(searches))
+        finally:
+            network.knn = plain_knn
+        knn_s = statistics.median(per_pass)
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(repeats):
+                model(x)
+    ops = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+    in_ops = sum(e.self_cpu_time_total for e in ops)
+    print(f"\nforward at batch 1, {x.shape[1]} points: {wall * 1e3:.1f} ms a pass (median of {repeats})")
+    print(f"  neighbour searches (k-d tree, {len(searches)} a pass): {knn_s * 1e3:.1f} ms, {100 * knn_s / wall:.0f}%")
+    print("  torch's ops, shares of their self time (torch.profiler):")
+    for e in ops[:top]:
+        print(f"    {e.key:<28} {100 * e.self_cpu_time_total / in_ops:5.1f}%  ({e.count // repeats} calls a pass)")
+
+
 def scaled(config, n: int):
     f = n / config.num_points
     return replace(config, num_points=n, subsample=tuple(max(16, int(s * f)) for s in config.subsample))
@@ -92,6 +134,8 @@ def main() -> int:
                 t = timed(fwd, args.repeats)
                 rate = batch * flops / t / 1e9
                 print(f"{n:>6} {batch:>5} {dtype:>5} {t * 1e3:>9.1f} {rate:>8.1f} {100 * rate / peak[dtype]:>6.1f}%")
+
+    forward_shares(GDN(base).eval(), torch.randn(1, base.num_points, 3) * 0.05, max(args.repeats, 10))
 
     print(f"\nneighbour search, the largest graph of each level (median of {args.repeats})")
     print(f"{'query':>6} {'source':>6} {'k':>3} {'batch':>5} {'k-d tree ms':>11} {'dense ms':>9} {'dense/tree':>10}")

@@ -248,7 +248,8 @@ def test_prefix_neighbours_give_the_graphs_a_fresh_search_gives():
     calls = ((256, 512, 8), (128, 512, 4), (128, 256, 8), (128, 128, 8), (64, 128, 8), (64, 64, 8), (16, 64, 8))
     for cloud in (torch.rand(2, 512, 3, generator=gen) * 0.1, grid):
         neighbours = PrefixNeighbours(cloud)
-        # The tiny config's calls in GDN.forward's order, with a narrower k over the input level.
+        # Graphs as GDN.forward asks for them (a block's first layer looks one level up, the others
+        # within it; the grasp points pool from the last level), and a narrower k over the input.
         for q, s, k in calls:
             fresh = knn(cloud[:, :q], cloud[:, :s], k)
             got = neighbours(q, s, k)

@@ -144,7 +144,8 @@ class PrefixNeighbours:
     it already has: each query point is searched on its own, so the neighbours of the first q points
     are the first q rows of a graph over q' >= q queries (same s, k); and the k nearest are the
     first k of a nearest-first search for k' > k wherever the k-th and (k+1)-th distances differ
-    (the set is then unique: where any row has a tie there, the search is run instead).
+    (the set is then unique). A row with a tie there is searched again on its own, which is what
+    a search of all the rows gives it.
     """
 
     def __init__(self, points: torch.Tensor):
@@ -158,10 +159,20 @@ class PrefixNeighbours:
                 continue
             if k_had == k:
                 return index[:, :q]
-            if k_had > k and dist is not None and not (dist[:, :q, k - 1] == dist[:, :q, k]).any():
-                return index[:, :q, :k]
+            if k_had > k and dist is not None:
+                return self._narrowed(index[:, :q, :k], dist[:, :q, k - 1] == dist[:, :q, k], s)
         index, dist = knn(self.points[:, :q], self.points[:, :s], k, distances=True)
         self.found.setdefault(s, []).append((q, k, index, dist))
+        return index
+
+    def _narrowed(self, index: torch.Tensor, tied: np.ndarray, s: int) -> torch.Tensor:
+        """The first k of a wider graph (B, Q, k), with the rows `tied` (B, Q) searched again."""
+        if not tied.any():
+            return index
+        index = index.clone()
+        for b in np.flatnonzero(tied.any(1)):
+            rows = torch.from_numpy(np.flatnonzero(tied[b]))
+            index[b, rows] = knn(self.points[b : b + 1, rows], self.points[b : b + 1, :s], index.shape[2])[0]
         return index
 
 

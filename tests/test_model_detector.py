@@ -239,12 +239,12 @@ def test_non_finite_candidates_are_dropped_before_selection(detector, field, cap
 def test_prefix_neighbours_give_the_graphs_a_fresh_search_gives():
     """GDN.forward reuses neighbour searches (PrefixNeighbours): every graph it hands out holds the
     neighbours a search of its own finds, also where a reused wider search has ties at the k-th
-    distance (a grid: there it searches again and hands out exactly the fresh search's graph)."""
+    distance (a grid: those rows are searched again, and are exactly the fresh search's rows)."""
     from model.network import PrefixNeighbours
 
     gen = torch.Generator().manual_seed(4)
     grid = torch.stack(torch.meshgrid(*[torch.arange(8.0)] * 3, indexing="ij"), -1).reshape(1, -1, 3)
-    grid = grid[:, torch.randperm(grid.shape[1], generator=gen)] * 0.01
+    grid = grid[:, torch.randperm(grid.shape[1], generator=gen)] * 0.125  # exact: equal distances tie
     calls = ((256, 512, 8), (128, 512, 4), (128, 256, 8), (128, 128, 8), (64, 128, 8), (64, 64, 8), (16, 64, 8))
     for cloud in (torch.rand(2, 512, 3, generator=gen) * 0.1, grid):
         neighbours = PrefixNeighbours(cloud)
@@ -259,8 +259,13 @@ def test_prefix_neighbours_give_the_graphs_a_fresh_search_gives():
             assert sum(map(len, neighbours.found.values())) == 4, "3 of the 7 graphs are parts of earlier ones"
     ties = PrefixNeighbours(grid)
     ties(512, 512, 20)
-    assert torch.equal(ties(256, 512, 6), knn(grid[:, :256], grid, 6)), "ties at the 6th distance: searched again"
-    assert len(ties.found[512]) == 2
+    narrowed, fresh = ties(256, 512, 6), knn(grid[:, :256], grid, 6)
+    dist = knn(grid, grid, 20, distances=True)[1][0, :256]
+    tied = torch.from_numpy(dist[:, 5] == dist[:, 6])
+    assert 0 < tied.sum() < 256, "the grid has rows with and rows without a tie at the 6th distance"
+    assert torch.equal(narrowed[0, tied], fresh[0, tied]), "rows with a tie: searched again"
+    assert torch.equal(narrowed.sort(-1).values, fresh.sort(-1).values)
+    assert len(ties.found[512]) == 1, "no search of all the rows"
 
 
 def test_forward_with_reused_neighbours_equals_fresh_searches(monkeypatch):

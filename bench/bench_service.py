@@ -18,7 +18,8 @@ previous post-processing (tests/reference_postprocess.py, as bench_postprocess.p
 timed in this process on the same clouds (on the CPU), interleaved with the current one, and
 swapped into the round trip for the previous end-to-end figure. --peer URL posts the same
 requests to that service, interleaved with ours (Contact-GraspNet cannot be installed here; any
-URL that answers POST /detect as ours does works, e.g. a second instance of this service).
+URL that answers POST /detect as ours does works, e.g. a second instance of this service, or one
+started from an earlier commit's tree: its ratio is the speed-up measured in the same run).
 --neighbour compares thread settings, one server each, in rounds alone and beside a CPU-bound
 process, alternating. The machine may be busy: compare the ratios, which are measured in the
 same run. Prints figures; never passes or fails on time.

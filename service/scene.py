@@ -63,7 +63,8 @@ def find_plane(
     offsets = -np.einsum("ij,ij->i", normals, a)
     counts = np.full(iterations, -1)
     # Planes × points, so that each plane's count runs along a contiguous row (counting down
-    # columns took 1.7 times as long); the same products, so the same counts.
+    # columns took 1.7 times as long). The same 3-term products: bit for bit the column form's
+    # distances with OpenBLAS, and the same counts on 28 test clouds.
     scored_t = np.ascontiguousarray(scored.T)
     for lo in range(0, iterations, PLANES_PER_PASS):  # bounded scratch: sample × PLANES_PER_PASS
         hi = min(iterations, lo + PLANES_PER_PASS)

@@ -28,7 +28,7 @@ from model.seeding import derive_seed as trial_seed
 
 from . import object_sets
 from .grasping import attempt, picture_title, save_picture, worker_context
-from .results import first_line, verdict
+from .results import first_line, touched_counts, verdict
 from .world import physics, scene
 from .world.sim_gripper import SimGripper
 
@@ -145,6 +145,8 @@ def run_trial(ctx: dict, spec: dict) -> dict:
                 "grasp_executed": a.grasp_executed,
                 "n_grasps": a.n_grasps or 0,
             }
+            if a.touched:
+                row["touched"] = a.touched
             if not a.success or (spec["index"] < PICTURES and round_ == 0):
                 picture = ctx["images"] / f"clutter-{spec['index']:04d}-round{round_:02d}.jpg"
                 save_picture(
@@ -167,6 +169,7 @@ def run_trial(ctx: dict, spec: dict) -> dict:
         "removed": len(tally.removed),
         "removed_objects": list(tally.removed),
         "left_workspace": left,
+        "redrops": sc.redrops,
         "remaining": remaining,
         "timings": timings,
     }
@@ -209,6 +212,7 @@ def summarize(records: list[dict]) -> dict:
         ],
         "reasons": dict(reasons),
         "attempt_reasons": dict(attempt_reasons),
+        "touched": touched_counts(attempts),
         "scenes": [
             {
                 "key": r["key"],

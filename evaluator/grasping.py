@@ -130,6 +130,7 @@ class Attempt:
     grasp_executed: dict | None = None  # the best feasible one
     target_body: int | None = None
     lift_height: float | None = None
+    touched: list[str] | None = None  # what the hand touched before closing (a contact failure): `touched_names`
     picture: np.ndarray | None = field(default=None, repr=False)  # RGB at the grasp (hand open); not in the record
     # What the service saw and answered (for evaluator.view); not in the record
     cloud: np.ndarray | None = field(default=None, repr=False)
@@ -191,7 +192,18 @@ def attempt(
     out.timings["execute_s"] = time.perf_counter() - t0
     out.outcome = "success" if result.success else "failure"
     out.reason, out.lift_height = result.reason, result.lift_height
+    if result.touched:
+        out.touched = touched_names(sc, result.touched, out.target_body)
     return out
+
+
+def touched_names(sc, bodies, target: int) -> list[str]:
+    """What the hand touched, in words: "target", "table", "tray" or "object <name>" (a neighbour)."""
+    names = {sc.table: "table", target: "target"}
+    if sc.tray is not None:
+        names[sc.tray] = "tray"
+    names.update({b: f"object {m.name}" for b, m in zip(sc.bodies, sc.models) if b != target})
+    return sorted(names.get(b, f"body {b}") for b in bodies)
 
 
 def picture_title(rec: dict) -> str:

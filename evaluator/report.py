@@ -185,6 +185,12 @@ def _reasons_table(doc: _Doc, reasons: dict[str, int]) -> None:
         )
 
 
+def _touched_table(doc: _Doc, touched: dict[str, int]) -> None:
+    """What the hand touched in the contact failures (records made before it was recorded have none)."""
+    if touched:
+        doc.table(["the hand touched, before closing", "attempts"], [[k, v] for k, v in sorted(touched.items())])
+
+
 def _errors_table(doc: _Doc, errors: list[dict], what: str) -> None:
     """Every error, one row each, with the object(s) it concerns and how often the trial ran."""
     if errors:
@@ -304,6 +310,7 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
                 [[k, _rate(v), v.get("errors", 0)] for k, v in sorted(s["per_object"].items())],
             )
         _reasons_table(doc, s["reasons"])
+        _touched_table(doc, s.get("touched", {}))
         errors = [{"object": name, **e} for name, errs in s.get("errors_by_object", {}).items() for e in errs]
         _errors_table(doc, errors, "object")
 
@@ -344,6 +351,7 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
             ["attempt outcome", "count"],
             [[k, v] for k, v in sorted(c["attempt_reasons"].items(), key=lambda kv: -kv[1])],
         )
+        _touched_table(doc, c.get("touched", {}))
         _errors_table(doc, [{**e, "objects": ", ".join(e["objects"])} for e in c["error_scenes"]], "objects")
 
     if "ap" in summary:

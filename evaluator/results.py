@@ -52,6 +52,16 @@ def verdict(record: dict) -> str:
     return f"{record['outcome']}: {first_line(record.get('reason', '?'))}"
 
 
+def touched_counts(attempts: list[dict]) -> dict[str, int]:
+    """Of the attempts that touched something before closing: how many touched the target, a
+    neighbour (another object), the table or the tray (an attempt that touched two counts in both)."""
+    counts: dict[str, int] = {}
+    for a in attempts:
+        for kind in sorted({"neighbour" if t.startswith("object ") else t for t in a.get("touched", ())}):
+            counts[kind] = counts.get(kind, 0) + 1
+    return counts
+
+
 def needs_rerun(record: dict) -> bool:
     """A stored record that a rerun runs again: a timeout or crash not yet retried, or a trial
     that waited for its object's preparation (it runs once the object prepares)."""

@@ -61,6 +61,17 @@ def test_clutter_scene_is_deterministic(models):
     assert (a[:, 2] > -0.01).all()
 
 
+def test_an_object_that_leaves_the_tray_while_the_pile_is_made_is_dropped_again(models, monkeypatch):
+    # Seed 22: one of these objects bounces out of the tray (found by trying seeds 0-39; 5 of 40 need a re-drop).
+    sc = scene.make_clutter_scene(models, seed=22)
+    assert sc.redrops >= 1 and all(sc.in_workspace(b) for b in sc.bodies) and len(sc.bodies) == 7
+    sc.close()
+    monkeypatch.setattr(scene, "PLACEMENT_TRIES", 1)  # one drop each: the old pile, with the object outside
+    sc = scene.make_clutter_scene(models, seed=22)
+    assert sc.redrops == 0 and not all(sc.in_workspace(b) for b in sc.bodies)
+    sc.close()
+
+
 def test_table_depth_backprojects_onto_the_table_plane():
     sc = scene.empty_scene()
     T = camera.look_at([0.3, 0.1, 0.5], [0.0, 0.0, 0.0])

@@ -56,6 +56,7 @@ class Scene:
         return self.tray is None or bool(max(abs(x), abs(y)) <= TRAY_INNER_HALF)
 
     placement_tries: int = 1  # drops it took for the single object to rest in the workspace
+    redrops: int = 0  # clutter: drops of objects that had ended outside the tray
 
     def pose(self, body: int) -> np.ndarray:
         pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
@@ -168,24 +169,39 @@ def make_clutter_scene(models: list[ObjectModel], seed: int, orientations: list 
 
     Each is dropped physics.CLUTTER_DROP_CLEARANCE above the pile so far, over a random spot of a disc
     of CLUTTER_RADIUS at the tray's centre, in a random orientation (or the given quaternions, one
-    per model); the walls keep what rolls or bounces inside. An object that still ends outside the
-    tray stays in the scene (the evaluator sees what a camera sees, and removes it as fallen out)."""
+    per model); the walls keep most of what rolls or bounces. An object that ends outside the tray
+    anyway (it bounced over a wall, or a later drop knocked it out) is dropped again, as a single
+    object that rolls away is (`redrops` counts them), up to PLACEMENT_TRIES drops of it: the scene
+    is the pile of all the objects in the tray, and a scene must not fail for what its making did.
+    One that is still outside stays in the scene (the evaluator sees what a camera sees, and removes
+    it as fallen out)."""
     if not models:
         raise ValueError("a clutter scene needs at least one object")
     rng = np.random.default_rng(seed)
     sc = empty_scene(seed, tray=True)
-    top = 0.0
+    drops = [0] * len(models)
+
+    def drop(i: int, draw: np.random.Generator, others: list[int]) -> int:
+        r, a = CLUTTER_RADIUS * np.sqrt(draw.uniform()), draw.uniform(0, 2 * np.pi)
+        top = max((p.getAABB(b, physicsClientId=sc.client)[1][2] for b in others), default=0.0)
+        start = [r * np.cos(a), r * np.sin(a), top + _drop_height(models[i]) + physics.CLUTTER_DROP_CLEARANCE]
+        quat = random_quaternion(draw)  # drawn either way, so given orientations change nothing else
+        drops[i] += 1
+        return spawn(sc.client, models[i], start, quat if orientations is None else orientations[i])
+
     for i, model in enumerate(models):
-        r, a = CLUTTER_RADIUS * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi)
-        h = _drop_height(model)
-        start = [r * np.cos(a), r * np.sin(a), top + h + physics.CLUTTER_DROP_CLEARANCE]
-        quat = random_quaternion(rng)  # drawn either way, so given orientations change nothing else
-        body = spawn(sc.client, model, start, quat if orientations is None else orientations[i])
-        sc.bodies.append(body)
+        sc.bodies.append(drop(i, rng, sc.bodies))
         sc.models.append(model)
         physics.settle(sc.client, sc.bodies, max_steps=720)
-        top = max(p.getAABB(b, physicsClientId=sc.client)[1][2] for b in sc.bodies)
+        # A re-drop draws from its own stream, so a scene whose objects all stayed in is what it always was.
+        while outside := [k for k, b in enumerate(sc.bodies) if not sc.in_workspace(b) and drops[k] < PLACEMENT_TRIES]:
+            for k in outside:
+                p.removeBody(sc.bodies[k], physicsClientId=sc.client)
+                others = [b for j, b in enumerate(sc.bodies) if j != k]
+                sc.bodies[k] = drop(k, np.random.default_rng([seed, k, drops[k]]), others)
+            physics.settle(sc.client, sc.bodies, max_steps=720)
     physics.settle(sc.client, sc.bodies)
+    sc.redrops = sum(drops) - len(models)
     return sc
 
 

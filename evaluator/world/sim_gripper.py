@@ -84,6 +84,7 @@ class GraspOutcome:
     reason: str  # "success", "collision_at_pregrasp", "contact_before_closing", "empty_grasp", "dropped", "slipped"
     lift_height: float = 0.0  # how far the target rose, metres
     opening: float = 0.0  # finger opening at the end of closing, metres
+    touched: tuple[int, ...] = ()  # bodies the hand touched before closing (a contact failure), sorted
 
     def to_dict(self) -> dict:
         return {
@@ -91,6 +92,7 @@ class GraspOutcome:
             "reason": self.reason,
             "lift_height": self.lift_height,
             "opening": self.opening,
+            "touched": list(self.touched),
         }
 
 
@@ -171,15 +173,20 @@ class SimGripper:
         """Open and out of the way (2 m above the table)."""
         self._teleport(PARK, (0, 0, 0, 1))
 
-    def _move_to(self, start: np.ndarray, end: np.ndarray, quat, speed: float, check_contacts: bool) -> bool:
-        """Drives the hand straight from start to end; False on the first contact when checking."""
+    def _move_to(self, start: np.ndarray, end: np.ndarray, quat, speed: float, check_contacts: bool) -> tuple[int, ...]:
+        """Drives the hand straight from start to end; when checking, it stops at the first contact
+        and returns the bodies touched (empty: the path was clear)."""
         n = max(1, int(np.ceil(np.linalg.norm(end - start) / speed / physics.TIME_STEP)))
         for i in range(1, n + 1):
             self._hold_at(start + (end - start) * i / n, quat)
             p.stepSimulation(physicsClientId=self.client)
-            if check_contacts and self.contacts():
-                return False
-        return True
+            if check_contacts and (touched := self.touched()):
+                return touched
+        return ()
+
+    def touched(self) -> tuple[int, ...]:
+        """The bodies in contact with the hand now, sorted."""
+        return tuple(sorted({c[2] for c in self.contacts()}))
 
     # ----------------------------------------------------------------- a grasp
 
@@ -203,10 +210,10 @@ class SimGripper:
         z0 = p.getBasePositionAndOrientation(target, physicsClientId=self.client)[0][2]
         self._teleport(pre, quat)
         p.performCollisionDetection(physicsClientId=self.client)
-        if self.contacts():
-            return GraspOutcome(False, "collision_at_pregrasp")
-        if not self._move_to(pre, position, quat, prm.approach_speed, check_contacts=True):
-            return GraspOutcome(False, "contact_before_closing")
+        if touched := self.touched():
+            return GraspOutcome(False, "collision_at_pregrasp", touched=touched)
+        if touched := self._move_to(pre, position, quat, prm.approach_speed, check_contacts=True):
+            return GraspOutcome(False, "contact_before_closing", touched=touched)
         self._command_fingers(self.spec.max_opening / 2, force=prm.grip_force)
         physics.step(self.client, int(prm.close_time / physics.TIME_STEP))
         opening = self.opening()

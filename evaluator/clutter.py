@@ -197,6 +197,7 @@ def summarize(records: list[dict]) -> dict:
         "grasp_success": Rate(sum(a["outcome"] == "success" for a in attempts), len(attempts)).to_dict(),
         "percent_cleared": (sum(r["removed"] for r in judged) / n_objects) if n_objects else 0.0,
         "left_workspace": sum(left_by_object.values()),
+        "redrops": sum(r.get("redrops", 0) for r in judged),  # (records made before re-drops have none)
         "left_workspace_by_object": dict(sorted(left_by_object.items())),
         "errors": sum(r["outcome"] == "error" for r in records),
         "error_scenes": [

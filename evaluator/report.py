@@ -321,7 +321,8 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
             f"Completion rate: {_rate(c['completion'])} (a scene is complete only when every object was removed by "
             f"a grasp). Grasp success rate: {_rate(c['grasp_success'])}. "
             f"Percent cleared: {_pct(c['percent_cleared'])}. {c['left_workspace']} object(s) left the workspace "
-            f"(not cleared). {c['errors']} scene(s) ended in an error "
+            f"(not cleared). {c.get('redrops', 0)} object(s) that bounced out of the tray while the piles were made "
+            f"were dropped again. {c['errors']} scene(s) ended in an error "
             f"and are not in the rates; counting them as failures, completion is "
             f"{_rate(c['completion_errors_as_failures'])}."
         )

@@ -28,7 +28,7 @@ from model.seeding import derive_seed as trial_seed
 
 from . import object_sets
 from .grasping import attempt, picture_title, save_picture, worker_context
-from .results import first_line, touched_counts, verdict
+from .results import first_line, touched_counts, unseen_contacts, verdict
 from .world import physics, scene
 from .world.sim_gripper import SimGripper
 
@@ -146,7 +146,7 @@ def run_trial(ctx: dict, spec: dict) -> dict:
                 "n_grasps": a.n_grasps or 0,
             }
             if a.touched:
-                row["touched"] = a.touched
+                row["touched"], row["contact_unseen_by"] = a.touched, a.contact_unseen_by
             if not a.success or (spec["index"] < PICTURES and round_ == 0):
                 picture = ctx["images"] / f"clutter-{spec['index']:04d}-round{round_:02d}.jpg"
                 save_picture(
@@ -214,6 +214,7 @@ def summarize(records: list[dict]) -> dict:
         "reasons": dict(reasons),
         "attempt_reasons": dict(attempt_reasons),
         "touched": touched_counts(attempts),
+        "unseen_contacts": unseen_contacts(attempts),
         "scenes": [
             {
                 "key": r["key"],

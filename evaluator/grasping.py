@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pybullet as p
+from scipy.spatial import cKDTree
 
 from model.geometry import Grasps
 from model.gripper import closing_region_mask, gripper_collides
@@ -131,6 +132,9 @@ class Attempt:
     target_body: int | None = None
     lift_height: float | None = None
     touched: list[str] | None = None  # what the hand touched before closing (a contact failure): `touched_names`
+    # ... and how far the nearest of those contacts lies from every posted point (m): far means the camera
+    # did not see the surface the hand hit, so no check on the posted cloud could have seen it coming
+    contact_unseen_by: float | None = None
     picture: np.ndarray | None = field(default=None, repr=False)  # RGB at the grasp (hand open); not in the record
     # What the service saw and answered (for evaluator.view); not in the record
     cloud: np.ndarray | None = field(default=None, repr=False)
@@ -194,6 +198,7 @@ def attempt(
     out.reason, out.lift_height = result.reason, result.lift_height
     if result.touched:
         out.touched = touched_names(sc, result.touched, out.target_body)
+        out.contact_unseen_by = float(cKDTree(cloud).query(np.asarray(result.contact_points))[0].min())
     return out
 
 

@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 
 from model.fileio import write_text_atomic  # noqa: E402
 
-from .results import ResultsStore, verdict  # noqa: E402
+from .results import UNSEEN_CONTACT, ResultsStore, verdict  # noqa: E402
 from .view import WORST_FIRST, write_view  # noqa: E402
 
 MAX_BARS = 60  # objects shown in the per-object plot (the worst ones when there are more)
@@ -185,10 +185,20 @@ def _reasons_table(doc: _Doc, reasons: dict[str, int]) -> None:
         )
 
 
-def _touched_table(doc: _Doc, touched: dict[str, int]) -> None:
-    """What the hand touched in the contact failures (records made before it was recorded have none)."""
-    if touched:
-        doc.table(["the hand touched, before closing", "attempts"], [[k, v] for k, v in sorted(touched.items())])
+def _touched_table(doc: _Doc, figures: dict) -> None:
+    """What the hand touched in the contact failures, and whether the camera had seen it (records made
+    before these were recorded have neither)."""
+    if figures.get("touched"):
+        doc.table(
+            ["the hand touched, before closing", "attempts"], [[k, v] for k, v in sorted(figures["touched"].items())]
+        )
+    where = figures.get("unseen_contacts", {})
+    if where.get("contacts"):
+        doc.para(
+            f"{where['unseen']} of {where['contacts']} contacts before closing were on a surface the camera did not "
+            f"see (more than {1000 * UNSEEN_CONTACT:g} mm from every posted point): no check on the posted cloud "
+            "could have foreseen them."
+        )
 
 
 def _errors_table(doc: _Doc, errors: list[dict], what: str) -> None:
@@ -310,7 +320,7 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
                 [[k, _rate(v), v.get("errors", 0)] for k, v in sorted(s["per_object"].items())],
             )
         _reasons_table(doc, s["reasons"])
-        _touched_table(doc, s.get("touched", {}))
+        _touched_table(doc, s)
         errors = [{"object": name, **e} for name, errs in s.get("errors_by_object", {}).items() for e in errs]
         _errors_table(doc, errors, "object")
 
@@ -352,7 +362,7 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
             ["attempt outcome", "count"],
             [[k, v] for k, v in sorted(c["attempt_reasons"].items(), key=lambda kv: -kv[1])],
         )
-        _touched_table(doc, c.get("touched", {}))
+        _touched_table(doc, c)
         _errors_table(doc, [{**e, "objects": ", ".join(e["objects"])} for e in c["error_scenes"]], "objects")
 
     if "ap" in summary:

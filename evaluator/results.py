@@ -62,6 +62,17 @@ def touched_counts(attempts: list[dict]) -> dict[str, int]:
     return counts
 
 
+# A contact point farther than this from every posted point was on a surface the camera did not see
+# (the posted clouds' points lie a few mm apart on what it saw).
+UNSEEN_CONTACT = 0.005  # m
+
+
+def unseen_contacts(attempts: list[dict]) -> dict[str, int]:
+    """Of the contact failures that say where they touched: how many touched a surface the camera did not see."""
+    where = [a["contact_unseen_by"] for a in attempts if a.get("contact_unseen_by") is not None]
+    return {"contacts": len(where), "unseen": sum(d > UNSEEN_CONTACT for d in where)}
+
+
 def needs_rerun(record: dict) -> bool:
     """A stored record that a rerun runs again: a timeout or crash not yet retried, or a trial
     that waited for its object's preparation (it runs once the object prepares)."""

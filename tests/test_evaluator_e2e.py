@@ -108,7 +108,8 @@ def test_tasks_results_report_and_resume(live_server, object_dirs, tmp_path):
     assert summary["clutter"]["grasp_success"]["trials"] == len(scene["attempts"])
     assert summary["clutter"]["redrops"] == scene["redrops"] >= 0
     contacts = [a for a in scene["attempts"] if a["reason"] in ("contact_before_closing", "collision_at_pregrasp")]
-    assert all(a["touched"] for a in contacts)  # what the hand hit is named
+    assert all(a["touched"] and a["contact_unseen_by"] >= 0 for a in contacts)  # what the hand hit, and where
+    assert summary["clutter"]["unseen_contacts"]["contacts"] == len(contacts)
     ref = [r for r in ap if r["views"] == 5 and r["points"] == 2048]
     assert summary["ap"]["overall"]["ap_h"] == pytest.approx(sum(r["ap_h"] for r in ref) / len(ref))
     assert [row["views"] for row in summary["ap"]["views"]] == [1, 5] and [

@@ -90,7 +90,8 @@ def test_contact_before_closing_fails(table_scene):
     # Shifted along the closing axis: the right finger comes down onto the box's top.
     out = SimGripper(client).execute([0, 0.045, 0.03], TOP_DOWN, box)
     assert not out.success and out.reason == "contact_before_closing"
-    assert out.touched == (box,)  # what it hit is recorded
+    assert out.touched == (box,)  # what it hit is recorded, and where: on the box's top face (z = 4 cm)
+    assert out.contact_points and all(abs(pt[2] - 0.04) < 0.002 for pt in out.contact_points)
     z = p.getBasePositionAndOrientation(box, physicsClientId=client)[0][2]
     assert abs(z - 0.02) < 0.005  # and the hand stopped there
 
@@ -138,11 +139,13 @@ def test_the_hand_must_clear_the_tray_walls(tray):
         assert out.success != tray and (out.success or out.reason == "contact_before_closing"), out
         if tray:  # named as the report names it
             from evaluator.grasping import touched_names
-            from evaluator.results import touched_counts
+            from evaluator.results import touched_counts, unseen_contacts
 
             assert touched_names(sc, out.touched, box) == ["tray"]
             rows = [{"touched": ["tray"]}, {"touched": ["object 003", "table", "target"]}, {}]
             assert touched_counts(rows) == {"tray": 1, "neighbour": 1, "table": 1, "target": 1}
+            rows = [{"contact_unseen_by": 0.001}, {"contact_unseen_by": 0.02}, {"touched": ["tray"]}]
+            assert unseen_contacts(rows) == {"contacts": 2, "unseen": 1}
         p.resetBasePositionAndOrientation(box, [x, 0, 0.01], [0, 0, 0, 1], physicsClientId=client)  # where it was
         physics.settle(client, [box])
         out = hand.execute([x, 0, 0.022], TOP_DOWN, box)

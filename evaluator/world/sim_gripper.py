@@ -85,6 +85,7 @@ class GraspOutcome:
     lift_height: float = 0.0  # how far the target rose, metres
     opening: float = 0.0  # finger opening at the end of closing, metres
     touched: tuple[int, ...] = ()  # bodies the hand touched before closing (a contact failure), sorted
+    contact_points: tuple = ()  # where it touched them: (x, y, z) world points on those bodies
 
     def to_dict(self) -> dict:
         return {
@@ -188,6 +189,10 @@ class SimGripper:
         """The bodies in contact with the hand now, sorted."""
         return tuple(sorted({c[2] for c in self.contacts()}))
 
+    def contact_points(self) -> tuple:
+        """Where the hand touches other bodies now: points on their surfaces, world frame."""
+        return tuple(tuple(c[6]) for c in self.contacts())
+
     # ----------------------------------------------------------------- a grasp
 
     def execute(self, position, rotation, target: int) -> GraspOutcome:
@@ -211,9 +216,9 @@ class SimGripper:
         self._teleport(pre, quat)
         p.performCollisionDetection(physicsClientId=self.client)
         if touched := self.touched():
-            return GraspOutcome(False, "collision_at_pregrasp", touched=touched)
+            return GraspOutcome(False, "collision_at_pregrasp", touched=touched, contact_points=self.contact_points())
         if touched := self._move_to(pre, position, quat, prm.approach_speed, check_contacts=True):
-            return GraspOutcome(False, "contact_before_closing", touched=touched)
+            return GraspOutcome(False, "contact_before_closing", touched=touched, contact_points=self.contact_points())
         self._command_fingers(self.spec.max_opening / 2, force=prm.grip_force)
         physics.step(self.client, int(prm.close_time / physics.TIME_STEP))
         opening = self.opening()

@@ -23,23 +23,28 @@ $(VENV)/.stamp-%: pyproject.toml
 	touch $@
 
 # The dataset and the model (README "Rebuilding"); every one of them resumes when rerun.
-# The training set of the shipped checkpoint: 150 random_urdfs + 150 generated household shapes
-# (each split 4:1), labeller v5 (physics-judged), then 200 clutter scenes of them in the tray.
-DATA ?= datasets/mixed_v5
+# The training set of the shipped checkpoint, built in two steps into one folder: 150 random_urdfs + 150
+# generated household shapes (each split 4:1), labeller v5 (physics-judged), 200 clutter scenes of them in
+# the tray (what was datasets/mixed_v5); then grown to 350 household shapes and 600 scenes. A scene draws
+# from the objects built so far, so one step with the final counts would give other scenes.
+DATA ?= datasets/mixed_v6
 OBJECTS ?= random_urdfs:150+household:150
 SCENES ?= 200
+GROWN_OBJECTS ?= random_urdfs:150+household:350
+GROWN_SCENES ?= 600
 HELDOUT_DATA ?= datasets/heldout_v5
+BUILD := OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0
 dataset: setup
-	OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --objects $(OBJECTS) --scenes $(SCENES) \
-		--split all --workers 2 --seed 0
+	$(BUILD) --objects $(OBJECTS) --scenes $(SCENES)
+	$(BUILD) --objects $(GROWN_OBJECTS) --scenes $(GROWN_SCENES)
 	OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(HELDOUT_DATA) --objects heldout --split val \
 		--workers 2 --seed 0
 
-# Fine-tunes the previous checkpoint on objects and scenes, with 1-5 views per cloud (the evaluator posts one).
+# Fine-tunes the previous checkpoint on objects and scenes, with 1-2 fused views per cloud (the evaluator posts one).
 train: setup-dev
 	OMP_NUM_THREADS=1 $(VENV)/bin/torchrun --standalone --nproc_per_node 2 -m model.train --data $(DATA) --out runs/mixed \
-		--init model/checkpoints/default --max-minutes 40 --epochs 10000 --samples-per-epoch 512 --batch-size 8 \
-		--lr 2e-4 --views 5 --min-views 1 --val-max 40 --threads 1 --seed 2
+		--init model/checkpoints/default --max-minutes 60 --epochs 10000 --samples-per-epoch 512 --batch-size 8 \
+		--lr 2e-4 --views 2 --min-views 1 --val-max 40 --threads 1 --seed 4
 
 # The card's AP tables: validation objects and scenes, then the public held-out set.
 evaluate: setup-dev

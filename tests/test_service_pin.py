@@ -2,8 +2,9 @@
 after rounding, across refactorings of the service and the Detector.
 
 The hashes were computed with the code of 2026-12-16 (before the service and Detector were
-restructured for issues 11 and 14) and recomputed, unchanged code, for the shipped checkpoint
-d2f2f3b8 (the fine-tune on household shapes and clutter scenes). They move, on purpose, only when
+restructured for issues 11 and 14) and recomputed, unchanged code, for the shipped checkpoints
+d2f2f3b8 (the fine-tune on household shapes and clutter scenes) and 81e47603 (its fine-tune on
+mixed_v6 with 1-2 views per cloud). They move, on purpose, only when
 the model changes (retraining, a new shipped checkpoint) or when the clouds change (the box scene
 in conftest, other world changes); then recompute them with `PIN_PRINT=1 pytest -s` on this file
 and say why in the commit. Any other change that moves them changed the results.
@@ -43,11 +44,11 @@ CASES = [
 ]
 
 PINS = {
-    "default": "9d81f9b12b7d0ac96aa3e94f9910e2f7a70c425a182996cb0aa1d61c10cc8351",
-    "collision": "7671d04f29cf8e610ae2bc250d964a10fb61cf542bb578d4941f2c1a02f3baf9",
-    "crop": "4b2830c4a541500b67803bc9ddc2ea896d737bf1e9408d4f5d74034ddfd893da",
-    "max_opening": "96f1a7686f51a4ac27fde4494670def22f1c63bd3a7db649b5d7ea6004d52093",
-    "everything": "ae95f5196314c089e7a58bf4156e23faeb7dbe5d2feea1e0988a4a6655a19bc3",
+    "default": "4715fe7a822cd867235bd22d1eb8ee0fe052856d26e77521435bed3b3b7b57a0",
+    "collision": "066f848550ae7ead7c00a4f67f39dc2b1d4018a6e45518fe921e1ee34f3c492f",
+    "crop": "0a9ace8b7e3c2d3bfcd94e1f02dcab0a40d4f2f81d4992da719422b3600ee406",
+    "max_opening": "e1d01e6f741ec021cac85df0750e4f4c4edc8f022c7d643ea8872aba639e5784",
+    "everything": "24ff01ae975a4ba63c6838767bf3570d492e8a15e42885b4d4c71cea2d5fb83e",
 }
 
 

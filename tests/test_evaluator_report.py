@@ -72,3 +72,12 @@ def test_taking_a_picture_never_changes_the_simulation():
     finally:
         for pile in piles:
             pile.close()
+
+
+def test_contact_failures_are_counted_by_what_and_where_they_touched():
+    from evaluator.results import touched_counts, unseen_contacts
+
+    rows = [{"touched": ["tray"]}, {"touched": ["object 003", "table", "target"]}, {}]
+    assert touched_counts(rows) == {"tray": 1, "neighbour": 1, "table": 1, "target": 1}
+    rows = [{"contact_unseen_by": 0.001}, {"contact_unseen_by": 0.02}, {"touched": ["tray"]}]
+    assert unseen_contacts(rows) == {"contacts": 2, "unseen": 1}

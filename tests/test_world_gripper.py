@@ -139,13 +139,8 @@ def test_the_hand_must_clear_the_tray_walls(tray):
         assert out.success != tray and (out.success or out.reason == "contact_before_closing"), out
         if tray:  # named as the report names it
             from evaluator.grasping import touched_names
-            from evaluator.results import touched_counts, unseen_contacts
 
             assert touched_names(sc, out.touched, box) == ["tray"]
-            rows = [{"touched": ["tray"]}, {"touched": ["object 003", "table", "target"]}, {}]
-            assert touched_counts(rows) == {"tray": 1, "neighbour": 1, "table": 1, "target": 1}
-            rows = [{"contact_unseen_by": 0.001}, {"contact_unseen_by": 0.02}, {"touched": ["tray"]}]
-            assert unseen_contacts(rows) == {"contacts": 2, "unseen": 1}
         p.resetBasePositionAndOrientation(box, [x, 0, 0.01], [0, 0, 0, 1], physicsClientId=client)  # where it was
         physics.settle(client, [box])
         out = hand.execute([x, 0, 0.022], TOP_DOWN, box)

@@ -38,7 +38,7 @@ TRAY_WALL_THICKNESS = 0.01  # m
 # would cut off the tray's near corners), so every view holds the whole tray.
 TRAY_VIEW_TARGET = (0.0, 0.0, 0.05)
 TRAY_VIEWS = camera.ViewSampling(distance=(0.6, 0.75))
-PLACEMENT_TRIES = 8  # seeded drops of a single object before it counts as one that will not rest
+PLACEMENT_TRIES = 8  # seeded drops of an object (single, or one of a pile) before it counts as one that will not rest
 
 
 @dataclass

@@ -84,17 +84,17 @@ class GraspOutcome:
     reason: str  # "success", "collision_at_pregrasp", "contact_before_closing", "empty_grasp", "dropped", "slipped"
     lift_height: float = 0.0  # how far the target rose, metres
     opening: float = 0.0  # finger opening at the end of closing, metres
-    touched: tuple[int, ...] = ()  # bodies the hand touched before closing (a contact failure), sorted
-    contact_points: tuple = ()  # where it touched them: (x, y, z) world points on those bodies
+    # a contact failure's contacts: (body, point on it in world coordinates) for each contact of the hand
+    contacts: tuple[tuple[int, tuple[float, float, float]], ...] = ()
 
-    def to_dict(self) -> dict:
-        return {
-            "success": self.success,
-            "reason": self.reason,
-            "lift_height": self.lift_height,
-            "opening": self.opening,
-            "touched": list(self.touched),
-        }
+    @property
+    def touched(self) -> tuple[int, ...]:
+        """The bodies the hand touched before closing, sorted."""
+        return tuple(sorted({body for body, _ in self.contacts}))
+
+    @property
+    def contact_points(self) -> tuple[tuple[float, float, float], ...]:
+        return tuple(point for _, point in self.contacts)
 
 
 @dataclass(frozen=True)
@@ -174,24 +174,20 @@ class SimGripper:
         """Open and out of the way (2 m above the table)."""
         self._teleport(PARK, (0, 0, 0, 1))
 
-    def _move_to(self, start: np.ndarray, end: np.ndarray, quat, speed: float, check_contacts: bool) -> tuple[int, ...]:
+    def _move_to(self, start: np.ndarray, end: np.ndarray, quat, speed: float, check_contacts: bool) -> tuple:
         """Drives the hand straight from start to end; when checking, it stops at the first contact
-        and returns the bodies touched (empty: the path was clear)."""
+        and returns the contacts (`touching`; empty: the path was clear)."""
         n = max(1, int(np.ceil(np.linalg.norm(end - start) / speed / physics.TIME_STEP)))
         for i in range(1, n + 1):
             self._hold_at(start + (end - start) * i / n, quat)
             p.stepSimulation(physicsClientId=self.client)
-            if check_contacts and (touched := self.touched()):
-                return touched
+            if check_contacts and (contacts := self.touching()):
+                return contacts
         return ()
 
-    def touched(self) -> tuple[int, ...]:
-        """The bodies in contact with the hand now, sorted."""
-        return tuple(sorted({c[2] for c in self.contacts()}))
-
-    def contact_points(self) -> tuple:
-        """Where the hand touches other bodies now: points on their surfaces, world frame."""
-        return tuple(tuple(c[6]) for c in self.contacts())
+    def touching(self) -> tuple[tuple[int, tuple[float, float, float]], ...]:
+        """The hand's contacts now: (other body, the contact point on it, world frame) for each."""
+        return tuple((c[2], tuple(c[6])) for c in self.contacts())
 
     # ----------------------------------------------------------------- a grasp
 
@@ -215,10 +211,10 @@ class SimGripper:
         z0 = p.getBasePositionAndOrientation(target, physicsClientId=self.client)[0][2]
         self._teleport(pre, quat)
         p.performCollisionDetection(physicsClientId=self.client)
-        if touched := self.touched():
-            return GraspOutcome(False, "collision_at_pregrasp", touched=touched, contact_points=self.contact_points())
-        if touched := self._move_to(pre, position, quat, prm.approach_speed, check_contacts=True):
-            return GraspOutcome(False, "contact_before_closing", touched=touched, contact_points=self.contact_points())
+        if contacts := self.touching():
+            return GraspOutcome(False, "collision_at_pregrasp", contacts=contacts)
+        if contacts := self._move_to(pre, position, quat, prm.approach_speed, check_contacts=True):
+            return GraspOutcome(False, "contact_before_closing", contacts=contacts)
         self._command_fingers(self.spec.max_opening / 2, force=prm.grip_force)
         physics.step(self.client, int(prm.close_time / physics.TIME_STEP))
         opening = self.opening()

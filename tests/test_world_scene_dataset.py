@@ -10,7 +10,7 @@ from evaluator.world import build_dataset, objects, scene, scene_dataset, source
 from evaluator.world.labels import LabelParams
 from model.data import GraspDataset, read_object_file
 from model.geometry import Grasps, quaternion_to_matrix
-from model.gripper import DEFAULT_GRIPPER, gripper_collides
+from model.gripper import DEFAULT_GRIPPER, closing_region_mask, gripper_collides
 
 
 def test_carried_labels_keep_each_grasp_where_it_was_on_the_object():
@@ -46,6 +46,19 @@ def test_tray_points_lie_on_the_walls_all_around():
     assert reach.min() >= inner - 1e-9 and reach.max() <= inner + t + 1e-9
     for axis in (0, 1):  # walls on all four sides
         assert (pts[:, axis] > inner).any() and (pts[:, axis] < -inner).any()
+
+
+def test_a_label_with_a_neighbour_between_its_open_fingers_is_not_clear():
+    # A top-down grasp at the origin, closing along y; a small block 3 cm to its side, between the
+    # open fingers (they stand at ±4.9 cm) and clear of the hand's body.
+    approach, closing = np.array([0.0, 0.0, -1.0]), np.array([0.0, 1.0, 0.0])
+    rotation = np.column_stack([approach, closing, np.cross(approach, closing)])[None]
+    g = Grasps(np.array([[0.0, 0.0, 0.05]]), rotation, np.full(1, 0.05), np.zeros(1))
+    block = np.stack(np.meshgrid(*[np.linspace(-0.005, 0.005, 5)] * 3), -1).reshape(-1, 3) + [0.0, 0.03, 0.05]
+    assert not gripper_collides(block, g, DEFAULT_GRIPPER)[0]
+    params = LabelParams()
+    assert not scene_dataset.clear_of(block, g, params)[0]
+    assert scene_dataset.clear_of(block + [0.0, 0.05, 0.0], g, params)[0]  # beyond the finger: clear
 
 
 @pytest.mark.slow
@@ -91,6 +104,8 @@ def test_builder_adds_clutter_scenes_whose_good_grasps_clear_the_pile(tmp_path):
             own = np.argmin([np.linalg.norm(s - gi.position[0], axis=1).min() for s in surfaces])
             others = np.concatenate([walls, *(s for j, s in enumerate(surfaces) if j != own)])
             assert not gripper_collides(others, gi, DEFAULT_GRIPPER)[0]
+            # ... and none lies between its open fingers (5 mm in from each: the builder's own points differ)
+            assert not closing_region_mask(others, gi, DEFAULT_GRIPPER, DEFAULT_GRIPPER.max_opening - 0.01).any()
         assert scene_dataset.clear_of(walls, good_grasps, params).all()
     assert sum(s["n_good"] for s in m["scenes"]) > 0
     # Scenes are read with the objects for training, and apart from them.
@@ -107,3 +122,11 @@ def test_builder_adds_clutter_scenes_whose_good_grasps_clear_the_pile(tmp_path):
     after = dict(np.load(first).items())
     assert before.keys() == after.keys() and all(np.array_equal(before[k], after[k]) for k in before)
     assert json.loads((out / "manifest.json").read_text())["scenes"] == m["scenes"]
+    # A scene built by an older scene labeller (no labels_version) is built again, with today's labels.
+    old = {k: v for k, v in np.load(first).items() if k != "labels_version"}
+    np.savez_compressed(first, **old)
+    assert scene_dataset.scene_labels_version(first) == 1
+    build_dataset.build(build_dataset.parse_args(args))
+    assert scene_dataset.scene_labels_version(first) == scene_dataset.SCENE_LABELS_VERSION
+    assert all(np.array_equal(after[k], v) for k, v in np.load(first).items())
+    assert (out / "scenes" / "scene_0001.npz").stat().st_mtime_ns == stamp

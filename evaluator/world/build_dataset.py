@@ -246,8 +246,8 @@ def _fan_out(kind: str, jobs: list[tuple], args, total: int, failures: dict, ffi
 def scene_jobs(args, jobs, done: dict, failures: dict, out: Path, params: dict) -> tuple[list, dict, list]:
     """(build_scene argument tuples still to run, records of the scenes already built, the wanted
     scenes' names) for --scenes; each scene draws from the built objects of its split. A scene
-    recorded as failed is not tried again."""
-    from .scene_dataset import scene_members, scene_name, scene_split
+    recorded as failed is not tried again; one built with older scene labels is built again."""
+    from .scene_dataset import SCENE_LABELS_VERSION, scene_labels_version, scene_members, scene_name, scene_split
 
     wanted = [i for i in range(args.scenes) if args.split in ("all", scene_split(i))]
     built = {
@@ -258,7 +258,7 @@ def scene_jobs(args, jobs, done: dict, failures: dict, out: Path, params: dict) 
     for i in wanted:
         name, pool = scene_name(i), built[scene_split(i)]
         path = out / "scenes" / f"{name}.npz"
-        if path.exists():
+        if path.exists() and scene_labels_version(path) == SCENE_LABELS_VERSION:
             records[name] = scene_record(name, scene_split(i), path)
         elif name not in failures:
             members = [pool[n] for n in scene_members(i, list(pool), args.seed)]

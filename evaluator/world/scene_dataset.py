@@ -30,13 +30,16 @@ import numpy as np
 
 from model.fileio import savez_atomic
 from model.geometry import Grasps
-from model.gripper import DEFAULT_GRIPPER
+from model.gripper import DEFAULT_GRIPPER, closing_region_mask
 from model.seeding import derive_seed, object_seed
 
 SCENE_OBJECTS = (2, 10)  # objects per scene, both ends included
 SCENE_VIEWS = 8  # views stored per scene; training fuses a random subset (model.train --min-views)
 OBSTACLE_POINTS = 3000  # surface points per neighbour: under 5 mm apart on a 10 cm object
 TRAY_POINT_SPACING = 0.003  # m between points on the tray walls
+# Stored in every scene file; a build rebuilds the scenes of an older version (their objects stay).
+# 2: a good label also holds no neighbour or wall between the open fingers (`clear_of`).
+SCENE_LABELS_VERSION = 2
 
 
 def scene_name(index: int) -> str:
@@ -45,6 +48,12 @@ def scene_name(index: int) -> str:
 
 def scene_split(index: int) -> str:
     return "val" if index % 5 == 4 else "train"
+
+
+def scene_labels_version(path) -> int:
+    """The SCENE_LABELS_VERSION a scene file was built with (files from before it was stored: 1)."""
+    with np.load(path) as z:
+        return int(z["labels_version"]) if "labels_version" in z.files else 1
 
 
 def scene_members(index: int, names: list[str], seed: int) -> list[str]:
@@ -89,13 +98,16 @@ def carried_labels(
 
 def clear_of(obstacles: np.ndarray, grasps: Grasps, params) -> np.ndarray:
     """(N,) bool: the open hand clears the obstacle points and the table, at the grasp and along
-    the approach (labels' test, with the labeller's margins)."""
+    the approach (labels' test, with the labeller's margins), and no obstacle point lies between
+    its open fingers: closing, they would squeeze a neighbour or a wall with the object, or stop on it."""
     from .labels import _approach_shifts, _collision_free
 
     if len(grasps) == 0:
         return np.zeros(0, dtype=bool)
     shifts = _approach_shifts(params, DEFAULT_GRIPPER)
-    return _collision_free(obstacles, grasps, DEFAULT_GRIPPER, params, 0.0, shifts)
+    free = _collision_free(obstacles, grasps, DEFAULT_GRIPPER, params, 0.0, shifts)
+    free[free] = ~closing_region_mask(obstacles, grasps[np.flatnonzero(free)], DEFAULT_GRIPPER).any(axis=1)
+    return free
 
 
 def build_scene(index: int, members: list, out: str, params: dict, seed: int) -> dict:
@@ -159,5 +171,6 @@ def build_scene(index: int, members: list, out: str, params: dict, seed: int) ->
         camera_pose=views.astype(np.float32),
         object_names=np.array([spec.name for spec, _ in members]),
         object_poses=np.array(poses, dtype=np.float64),
+        labels_version=np.int32(SCENE_LABELS_VERSION),
     )
     return {"name": name, "split": split, "file": f"scenes/{path.name}", "n_objects": len(members)}

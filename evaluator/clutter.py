@@ -28,7 +28,7 @@ from model.seeding import derive_seed as trial_seed
 
 from . import object_sets
 from .grasping import attempt, picture_title, save_picture, worker_context
-from .results import first_line, touched_counts, unseen_contacts, verdict
+from .results import closed_on_counts, first_line, touched_counts, unseen_contacts, verdict
 from .world import physics, scene
 from .world.sim_gripper import SimGripper
 
@@ -214,6 +214,7 @@ def summarize(records: list[dict]) -> dict:
         "reasons": dict(reasons),
         "attempt_reasons": dict(attempt_reasons),
         "touched": touched_counts(attempts),
+        "closed_on": closed_on_counts(attempts),
         "unseen_contacts": unseen_contacts(attempts),
         "scenes": [
             {

@@ -135,6 +135,8 @@ class Attempt:
     # ... and how far the nearest of those contacts lies from every posted point (m): far means the camera
     # did not see the surface the hand hit, so no check on the posted cloud could have seen it coming
     contact_unseen_by: float | None = None
+    # An empty grasp's: what each finger rests on once closed (`touched_names`; [] a finger that met nothing)
+    closed_on: list[list[str]] | None = None
     picture: np.ndarray | None = field(default=None, repr=False)  # RGB at the grasp (hand open); not in the record
     # What the service saw and answered (for evaluator.view); not in the record
     cloud: np.ndarray | None = field(default=None, repr=False)
@@ -199,6 +201,8 @@ def attempt(
     if result.touched:
         out.touched = touched_names(sc, result.touched, out.target_body)
         out.contact_unseen_by = float(cKDTree(cloud).query(np.asarray(result.contact_points))[0].min())
+    if result.closed_on is not None:
+        out.closed_on = [touched_names(sc, finger, out.target_body) for finger in result.closed_on]
     return out
 
 

@@ -186,12 +186,15 @@ def _reasons_table(doc: _Doc, reasons: dict[str, int]) -> None:
 
 
 def _touched_table(doc: _Doc, figures: dict) -> None:
-    """What the hand touched in the contact failures, and whether the camera had seen it (records made
-    before these were recorded have neither)."""
+    """What the hand touched in the contact failures, whether the camera had seen it, and what the fingers
+    of the empty grasps closed on (records made before these were recorded have none of them)."""
     if figures.get("touched"):
         doc.table(
             ["the hand touched, before closing", "attempts"], [[k, v] for k, v in sorted(figures["touched"].items())]
         )
+    if figures.get("closed_on"):
+        rows = [[k, v] for k, v in sorted(figures["closed_on"].items())]
+        doc.table(["an empty grasp's fingers closed on", "attempts"], rows)
     where = figures.get("unseen_contacts", {})
     if where.get("contacts"):
         doc.para(

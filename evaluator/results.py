@@ -62,6 +62,20 @@ def touched_counts(attempts: list[dict]) -> dict[str, int]:
     return counts
 
 
+def closed_on_counts(attempts: list[dict]) -> dict[str, int]:
+    """Of the empty grasps that say what the fingers closed on: how many had a finger on the tray, on a
+    neighbour, on the table, or on the target alone (the other finger met nothing: the target slipped
+    away or was missed); a grasp with fingers on two of these counts in both."""
+    counts: dict[str, int] = {}
+    for a in attempts:
+        if a.get("closed_on") is None:
+            continue
+        on = {"neighbour" if t.startswith("object ") else t for finger in a["closed_on"] for t in finger} - {"target"}
+        for kind in sorted(on) or ["target or nothing"]:
+            counts[kind] = counts.get(kind, 0) + 1
+    return counts
+
+
 # A contact point farther than this from every posted point was on a surface the camera did not see
 # (the posted clouds' points lie a few mm apart on what it saw).
 UNSEEN_CONTACT = 0.005  # m

@@ -19,7 +19,7 @@ from model.seeding import derive_seed as trial_seed
 
 from . import object_sets
 from .grasping import attempt, picture_title, save_picture, snapshot, worker_context
-from .results import SCENE, error_record, first_line, touched_counts, unseen_contacts, verdict
+from .results import SCENE, closed_on_counts, error_record, first_line, touched_counts, unseen_contacts, verdict
 from .view import save_view
 from .world import camera, scene
 from .world.sim_gripper import SimGripper
@@ -123,6 +123,7 @@ def summarize(records: list[dict]) -> dict:
         "errors_by_object": {k: v for k, v in sorted(errors_by_object.items())},
         "reasons": dict(reasons),
         "touched": touched_counts(judged),
+        "closed_on": closed_on_counts(judged),
         "unseen_contacts": unseen_contacts(judged),
         "trials": len(records),
     }

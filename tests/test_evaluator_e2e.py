@@ -110,6 +110,9 @@ def test_tasks_results_report_and_resume(live_server, object_dirs, tmp_path):
     contacts = [a for a in scene["attempts"] if a["reason"] in ("contact_before_closing", "collision_at_pregrasp")]
     assert all(a["touched"] and a["contact_unseen_by"] >= 0 for a in contacts)  # what the hand hit, and where
     assert summary["clutter"]["unseen_contacts"]["contacts"] == len(contacts)
+    empty = [a for a in scene["attempts"] if a["reason"] == "empty_grasp"]
+    assert all(len(a["closed_on"]) == 2 for a in empty)  # what each finger closed on
+    assert sum(summary["clutter"]["closed_on"].values()) >= len(empty)
     ref = [r for r in ap if r["views"] == 5 and r["points"] == 2048]
     assert summary["ap"]["overall"]["ap_h"] == pytest.approx(sum(r["ap_h"] for r in ref) / len(ref))
     assert [row["views"] for row in summary["ap"]["views"]] == [1, 5] and [

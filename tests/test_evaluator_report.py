@@ -75,9 +75,13 @@ def test_taking_a_picture_never_changes_the_simulation():
 
 
 def test_contact_failures_are_counted_by_what_and_where_they_touched():
-    from evaluator.results import touched_counts, unseen_contacts
+    from evaluator.results import closed_on_counts, touched_counts, unseen_contacts
 
     rows = [{"touched": ["tray"]}, {"touched": ["object 003", "table", "target"]}, {}]
     assert touched_counts(rows) == {"tray": 1, "neighbour": 1, "table": 1, "target": 1}
     rows = [{"contact_unseen_by": 0.001}, {"contact_unseen_by": 0.02}, {"touched": ["tray"]}]
     assert unseen_contacts(rows) == {"contacts": 2, "unseen": 1}
+    # Empty grasps, by what a finger closed on other than the target.
+    rows = [{"closed_on": [["target"], ["tray"]]}, {"closed_on": [["object 003"], ["table", "tray"]]}]
+    rows += [{"closed_on": [["target"], []]}, {"closed_on": [[], []]}, {"touched": ["tray"]}]
+    assert closed_on_counts(rows) == {"tray": 2, "neighbour": 1, "table": 1, "target or nothing": 2}

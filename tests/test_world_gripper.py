@@ -81,6 +81,19 @@ def test_empty_grasp_fails(table_scene):
     out = SimGripper(client).execute([0, 0, 0.03], TOP_DOWN, box)
     assert not out.success and out.reason == "empty_grasp"
     assert out.opening < 0.005  # the fingers closed on nothing
+    assert out.closed_on == ((), ())
+
+
+def test_an_empty_grasp_names_what_each_finger_closed_on(table_scene):
+    # Two 2 cm cubes 2 cm apart, the grasp between them: each finger closes on one, and only one of
+    # them is the target.
+    client = table_scene.client
+    target = make_box(client, (0.01, 0.01, 0.01), (0, 0.02, 0.01), mass=0.05)
+    neighbour = make_box(client, (0.01, 0.01, 0.01), (0, -0.02, 0.01), mass=0.05)
+    physics.settle(client, [target, neighbour])
+    out = SimGripper(client).execute([0, 0, 0.025], TOP_DOWN, target)
+    assert out.reason == "empty_grasp", out
+    assert sorted(out.closed_on) == sorted([(target,), (neighbour,)])
 
 
 def test_contact_before_closing_fails(table_scene):

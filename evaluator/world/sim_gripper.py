@@ -86,6 +86,8 @@ class GraspOutcome:
     opening: float = 0.0  # finger opening at the end of closing, metres
     # a contact failure's contacts: (body, point on it in world coordinates) for each contact of the hand
     contacts: tuple[tuple[int, tuple[float, float, float]], ...] = ()
+    # an empty grasp's: the bodies each finger rests on once closed (sorted; empty: that finger met nothing)
+    closed_on: tuple[tuple[int, ...], tuple[int, ...]] | None = None
 
     @property
     def touched(self) -> tuple[int, ...]:
@@ -219,7 +221,8 @@ class SimGripper:
         physics.step(self.client, int(prm.close_time / physics.TIME_STEP))
         opening = self.opening()
         if not (self.contacts(0, target) and self.contacts(1, target)):
-            return GraspOutcome(False, "empty_grasp", opening=opening)
+            on = tuple(tuple(sorted({c[2] for c in self.contacts(finger)})) for finger in (0, 1))
+            return GraspOutcome(False, "empty_grasp", opening=opening, closed_on=on)
         self._move_to(position, position + np.array([0, 0, prm.lift]), quat, prm.lift_speed, check_contacts=False)
         physics.step(self.client, int(prm.hold_time / physics.TIME_STEP))
         lifted = p.getBasePositionAndOrientation(target, physicsClientId=self.client)[0][2] - z0

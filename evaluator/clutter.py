@@ -27,7 +27,7 @@ from model.metrics import Rate
 from model.seeding import derive_seed as trial_seed
 
 from . import object_sets
-from .grasping import attempt, picture_title, save_picture, worker_context
+from .grasping import FAILURE_DETAILS, attempt, picture_title, save_picture, worker_context
 from .results import closed_on_counts, first_line, touched_counts, unseen_contacts, verdict
 from .world import physics, scene
 from .world.sim_gripper import SimGripper
@@ -145,8 +145,7 @@ def run_trial(ctx: dict, spec: dict) -> dict:
                 "grasp_executed": a.grasp_executed,
                 "n_grasps": a.n_grasps or 0,
             }
-            if a.touched:
-                row["touched"], row["contact_unseen_by"] = a.touched, a.contact_unseen_by
+            row.update({k: v for k in FAILURE_DETAILS if (v := getattr(a, k)) is not None})
             if not a.success or (spec["index"] < PICTURES and round_ == 0):
                 picture = ctx["images"] / f"clutter-{spec['index']:04d}-round{round_:02d}.jpg"
                 save_picture(

@@ -39,6 +39,8 @@ TABLE_POINTS = 3000  # at most this many table points posted (~4 mm apart over t
 MAX_APPROACH_UP = 0.0  # approach · z above this means the hand comes from below the table
 COLLISION_MARGIN = LabelParams().collision_margin  # the margin the ground-truth labels keep, 2 mm
 PICTURE_SIZE = (640, 480)  # pixels of a report picture
+# What a failed attempt records of how it failed, beside its reason (`Attempt`); a clutter row carries them too
+FAILURE_DETAILS = ("touched", "contact_unseen_by", "closed_on")
 
 
 def worker_context(config: dict) -> dict:

@@ -85,3 +85,11 @@ def test_contact_failures_are_counted_by_what_and_where_they_touched():
     rows = [{"closed_on": [["target"], ["tray"]]}, {"closed_on": [["object 003"], ["table", "tray"]]}]
     rows += [{"closed_on": [["target"], []]}, {"closed_on": [[], []]}, {"touched": ["tray"]}]
     assert closed_on_counts(rows) == {"tray": 2, "neighbour": 1, "table": 1, "target or nothing": 2}
+
+
+def test_every_failure_detail_is_a_field_of_an_attempt():
+    from dataclasses import fields
+
+    from evaluator.grasping import FAILURE_DETAILS, Attempt
+
+    assert set(FAILURE_DETAILS) <= {f.name for f in fields(Attempt)}  # clutter rows copy them by name

@@ -114,6 +114,15 @@ def _clutter(p):
     p.add_argument("--scene-objects", type=int, default=7, help="objects dropped per scene (the paper: 7)")
 
 
+def _clear_environment(p):
+    p.add_argument(
+        "--clear-environment",
+        action="store_true",
+        help="also drop grasps whose open fingers hold a point of the table or the tray (the client knows "
+        "them): the fingers would close on it. Not the paper's protocol, nor the headline figures'",
+    )
+
+
 def _ap(p):
     p.add_argument(
         "--dataset",
@@ -160,9 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     for name, extra, text in [
         ("ap", [_ap], "grasp AP (AP_H, AP_E) on dataset clouds through /detect"),
-        ("single", [_single], "single-object grasping trials in PyBullet"),
-        ("clutter", [_clutter], "clutter removal scenes in PyBullet"),
-        ("all", [_ap, _single, _clutter], "ap, single and clutter into one report"),
+        ("single", [_single, _clear_environment], "single-object grasping trials in PyBullet"),
+        ("clutter", [_clutter, _clear_environment], "clutter removal scenes in PyBullet"),
+        ("all", [_ap, _single, _clutter, _clear_environment], "ap, single and clutter into one report"),
     ]:
         p = sub.add_parser(name, help=text)
         _common(p)

@@ -27,7 +27,7 @@ from model.metrics import Rate
 from model.seeding import derive_seed as trial_seed
 
 from . import object_sets
-from .grasping import FAILURE_DETAILS, attempt, picture_title, save_picture, worker_context
+from .grasping import FAILURE_DETAILS, attempt, clear_environment_param, picture_title, save_picture, worker_context
 from .results import closed_on_counts, first_line, touched_counts, unseen_contacts, verdict
 from .world import physics, scene
 from .world.sim_gripper import SimGripper
@@ -88,7 +88,12 @@ def params(args) -> dict:
             f"--scene-objects {args.scene_objects}: a clutter scene takes that many different objects; "
             f"the set has {len(specs)}"
         )
-    return {"objects": [s.to_dict() for s in specs], "top_k": args.top_k, "scene_objects": args.scene_objects}
+    return {
+        "objects": [s.to_dict() for s in specs],
+        "top_k": args.top_k,
+        "scene_objects": args.scene_objects,
+        **clear_environment_param(args),
+    }
 
 
 def specs(args) -> list[dict]:
@@ -132,7 +137,7 @@ def run_trial(ctx: dict, spec: dict) -> dict:
                 break
             seed = trial_seed(spec["seed"], "round", round_)
             cam = scene.tray_views(1, seed=seed)[0]
-            a = attempt(ctx["client"], sc, hand, cam, seed, ctx["top_k"], ctx["min_points"])
+            a = attempt(ctx, sc, hand, cam, seed)
             for k in ("render_s", "execute_s"):
                 timings[k] += a.timings.get(k, 0.0)
             timings["detect_s"] += a.timings["detect_s"]

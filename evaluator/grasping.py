@@ -7,7 +7,8 @@ workspace crop above the table top, so the network sees the objects only while i
 check (collision_check=true: the gripper body, opened to the maximum, against every posted point)
 also tests the hand against the visible table and the other objects. Client side, with the same
 collision test (model.gripper), grasps are dropped whose approach points upwards (the hand would
-come from below the table) or whose straight approach from the pre-grasp pose hits the cloud.
+come from below the table) or whose straight approach from the pre-grasp pose hits the cloud; with
+--clear-environment (not the paper's protocol), also those whose open fingers hold a table or tray point.
 The sim gripper of the world executes the first feasible grasp in the service's ranking.
 Each attempt also takes a picture for the report (`Attempt.picture`); the task keeps the ones
 the report needs (`save_picture`).
@@ -54,6 +55,7 @@ def worker_context(config: dict) -> dict:
         "client": client,
         "models": object_sets.ModelCache(object_sets.specs_from_dicts(config["objects"])),
         "top_k": config["top_k"],
+        "clear_environment": bool(config.get("clear_environment", False)),
         "min_points": int(info.get("min_points", 1)),
         "images": Path(config["out"]) / "images",
     }
@@ -153,12 +155,29 @@ class Attempt:
         return {k: copy.deepcopy(v) for k in kept if (v := getattr(self, k)) is not None}
 
 
-def attempt(
-    client, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int, top_k: int, min_points: int, look_at=None
-) -> Attempt:
-    """One attempt in scene `sc`: render, detect, filter, execute the best feasible grasp. The
-    attempt's `picture` shows the scene with the open hand at the executed grasp (or, when none
-    was executed, the scene around `look_at`): the task decides whether to keep it."""
+def clear_environment_param(args) -> dict:
+    """The run parameter of --clear-environment, present only when set: folders run without it resume as before."""
+    return {"clear_environment": True} if args.clear_environment else {}
+
+
+def feasible_grasps(
+    cloud: np.ndarray, environment: np.ndarray, grasps: Grasps, backoff: float, clear_environment: bool
+) -> np.ndarray:
+    """Indices, in ranking order, of the grasps the sim gripper may execute: the approach does not point
+    upwards and the straight approach is free of the posted `cloud`; with clear_environment, also no
+    point of the `environment` (table and tray points) lies between the open fingers."""
+    ok = (grasps.approach[:, 2] <= MAX_APPROACH_UP) & approach_clear(cloud, grasps, backoff)
+    if clear_environment and len(environment):
+        ok &= ~closing_region_mask(environment, grasps).any(axis=1)
+    return np.flatnonzero(ok)
+
+
+def attempt(ctx: dict, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int, look_at=None) -> Attempt:
+    """One attempt in scene `sc` with a worker's context `ctx` (`worker_context`): render, detect,
+    filter, execute the best feasible grasp. The attempt's `picture` shows the scene with the open
+    hand at the executed grasp (or, when none was executed, the scene around `look_at`): the task
+    decides whether to keep it."""
+    client, top_k, min_points = ctx["client"], ctx["top_k"], ctx["min_points"]
     t0 = time.perf_counter()
     walls = () if sc.tray is None else (sc.tray,)
     objects, body_ids, table = render_scene_cloud(sc.client, camera_pose, seed, walls)
@@ -187,7 +206,7 @@ def attempt(
     if len(g) == 0:
         return nothing_executed("no_grasp_detected")
     out.grasp_sent = grasp_dict(g, 0)
-    feasible = np.flatnonzero((g.approach[:, 2] <= MAX_APPROACH_UP) & approach_clear(cloud, g, hand.params.backoff))
+    feasible = feasible_grasps(cloud, table, g, hand.params.backoff, ctx["clear_environment"])
     out.n_feasible = len(feasible)
     if len(feasible) == 0:
         return nothing_executed("no_feasible_grasp")

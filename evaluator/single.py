@@ -18,7 +18,7 @@ from model.metrics import Rate
 from model.seeding import derive_seed as trial_seed
 
 from . import object_sets
-from .grasping import attempt, picture_title, save_picture, snapshot, worker_context
+from .grasping import attempt, clear_environment_param, picture_title, save_picture, snapshot, worker_context
 from .results import SCENE, closed_on_counts, error_record, first_line, touched_counts, unseen_contacts, verdict
 from .view import save_view
 from .world import camera, scene
@@ -29,7 +29,7 @@ TASK = "single"
 
 def params(args) -> dict:
     specs = object_sets.resolve(args.objects, args.scale, args.max_objects)
-    return {"objects": [s.to_dict() for s in specs], "top_k": args.top_k}
+    return {"objects": [s.to_dict() for s in specs], "top_k": args.top_k, **clear_environment_param(args)}
 
 
 def specs(args) -> list[dict]:
@@ -71,7 +71,7 @@ def run_trial(ctx: dict, spec: dict) -> dict:
         cam = camera.views_around(pose[:3], 1, seed=spec["seed"])[0]
         hand = SimGripper(sc.client)
         scene_s = time.perf_counter() - t0
-        out = attempt(ctx["client"], sc, hand, cam, spec["seed"], ctx["top_k"], ctx["min_points"], look_at=pose[:3])
+        out = attempt(ctx, sc, hand, cam, spec["seed"], look_at=pose[:3])
     finally:
         sc.close()
     rec = {**out.to_record(), **placed, "camera_pose": cam}

@@ -160,3 +160,20 @@ def test_the_hand_must_clear_the_tray_walls(tray):
         assert out.success, out
     finally:
         sc.close()
+
+
+def test_clear_environment_drops_grasps_whose_fingers_hold_a_tray_point():
+    import argparse
+
+    from evaluator.grasping import clear_environment_param, feasible_grasps
+
+    # Two top-down grasps; a block of tray points sits between the open fingers of the first only,
+    # clear of its body (the fingers stand at ±4.9 cm).
+    g = Grasps(np.array([[0.0, 0.0, 0.05], [0.3, 0.0, 0.05]]), np.stack([TOP_DOWN] * 2), np.full(2, 0.05), np.ones(2))
+    tray = np.stack(np.meshgrid(*[np.linspace(-0.004, 0.004, 3)] * 3), -1).reshape(-1, 3) + [0.0, 0.03, 0.05]
+    objects = np.array([[0.0, -0.01, 0.05], [0.3, 0.0, 0.05]])
+    assert feasible_grasps(objects, tray, g, 0.05, clear_environment=False).tolist() == [0, 1]
+    assert feasible_grasps(objects, tray, g, 0.05, clear_environment=True).tolist() == [1]
+    # The run parameter exists only when asked for: folders run without it resume unchanged.
+    assert clear_environment_param(argparse.Namespace(clear_environment=False)) == {}
+    assert clear_environment_param(argparse.Namespace(clear_environment=True)) == {"clear_environment": True}

@@ -141,6 +141,7 @@ class Request:
                 self.prepared,
                 self.frame,
                 cloud,
+                None,
                 self.top_k,
                 None,
                 None,

@@ -12,7 +12,8 @@ then select, as VGN does):
 4. the network, NETWORK_CHUNK clouds per pass, and C2F decoding of every (point, cell);
 5. selection (`_select`): candidates best first; with max_opening those needing a wider opening
    are dropped; greedy NMS; with collision_check those whose open gripper contains a point of
-   the whole posted cloud (also outside the workspace) are dropped; the first top_k survivors,
+   the whole posted cloud (also outside the workspace) are dropped, and with
+   clear_outside_workspace those whose open fingers hold a point outside it; the first top_k survivors,
    with their widths. Everything but the network's output is undone on the grasps, which come
    back in the frame of the input points.
 """
@@ -80,6 +81,12 @@ class Detection:
     points_in_workspace: int
     points_used: int  # given to the network (resampled to its input size); 0 when the workspace held too few
     timings: dict = field(default_factory=dict)  # preprocess_s, network_s, decode_nms_s, collision_s
+
+
+def in_box(points: np.ndarray, box) -> np.ndarray:
+    """(N,) bool: the point lies in the axis-aligned box (lower, upper corners), faces included."""
+    lo, hi = (np.asarray(c, dtype=np.float64) for c in box)
+    return np.all((points >= lo) & (points <= hi), axis=1)
 
 
 def rotation_to_z(up) -> np.ndarray:
@@ -228,6 +235,7 @@ class Detector:
         workspace=None,
         max_opening: float | None = None,
         collision_check: bool = False,
+        clear_outside_workspace: bool = False,
         max_collision_tests: int | None = None,
         nms_distance: float = SAME_GRASP_DISTANCE,
         nms_angle_deg: float = SAME_GRASP_ANGLE_DEG,
@@ -239,10 +247,23 @@ class Detector:
         self._check_options(top_k, workspace, max_opening, nms_distance, nms_angle_deg)
         rotation_to_z(up)
         for i, cloud in enumerate(clouds):
-            n = len(self._check(cloud, i))
-            if collision_check and max_collision_tests is not None and n * int(top_k) > max_collision_tests:
+            pts = self._check(cloud, i)
+            # Points each grasp is tested against: the whole cloud for collisions, those outside the box for
+            # the closing region.
+            n = len(pts) if collision_check else 0
+            if clear_outside_workspace and workspace is not None:
+                n += len(pts) - int(in_box(pts, workspace).sum())
+            if max_collision_tests is not None and n * int(top_k) > max_collision_tests:
+                what = " and ".join(
+                    name
+                    for name, on in (
+                        ("collision_check", collision_check),
+                        ("clear_outside_workspace", clear_outside_workspace),
+                    )
+                    if on
+                )
                 raise DetectorInputError(
-                    f"collision_check on {n} points with top_k {top_k} needs {n * int(top_k)} point tests, "
+                    f"{what} on {n} points with top_k {top_k} needs {n * int(top_k)} point tests, "
                     f"over the limit of "
                     f"{max_collision_tests}; send fewer points or ask for fewer grasps",
                     "top_k",
@@ -259,6 +280,7 @@ class Detector:
         workspace=None,
         max_opening: float | None = None,
         collision_check: bool = False,
+        clear_outside_workspace: bool = False,
         max_collision_tests: int | None = None,
         nms_distance: float = SAME_GRASP_DISTANCE,
         nms_angle_deg: float = SAME_GRASP_ANGLE_DEG,
@@ -270,9 +292,12 @@ class Detector:
         max_opening: drop grasps that need a wider opening (at most the gripper's opening).
         collision_check: drop grasps whose gripper, opened to max_opening (default: the
             gripper's), contains any point of the cloud, the points outside the workspace included.
+        clear_outside_workspace: drop grasps whose closing region (at that opening) holds a point
+            outside the workspace box: what the caller's crop marks as not for grasping (a bin's
+            walls, the table), so the fingers never close on it. Without a workspace, nothing is outside.
         max_collision_tests: a bound on the point-in-gripper tests per cloud (points × grasps
-            checked); a cloud whose top_k grasps alone would exceed it is refused, and the search
-            for free grasps stops when it is spent.
+            checked, by either test); a cloud whose top_k grasps alone would exceed it is refused,
+            and the search for free grasps stops when it is spent.
         Up to top_k grasps come back: exactly top_k whenever that many pass the filters among the
         MAX_SEARCH best candidates (and within max_collision_tests). Bad input raises
         DetectorInputError naming the argument (see `check`).
@@ -284,6 +309,7 @@ class Detector:
             workspace=workspace,
             max_opening=max_opening,
             collision_check=collision_check,
+            clear_outside_workspace=clear_outside_workspace,
             max_collision_tests=max_collision_tests,
             nms_distance=nms_distance,
             nms_angle_deg=nms_angle_deg,
@@ -291,13 +317,17 @@ class Detector:
         top_k = int(top_k)
         rot = rotation_to_z(up)
         checked = [np.asarray(cloud) for cloud in clouds]
-        collision_budget = max_collision_tests if collision_check else None
+        tested = collision_check or clear_outside_workspace
+        collision_budget = max_collision_tests if tested else None
         t0 = time.perf_counter()
+        outside = [None] * len(checked)
         if workspace is None:
             cropped = checked
         else:
-            lo, hi = (np.asarray(c, dtype=np.float64) for c in workspace)
-            cropped = [pts[np.all((pts >= lo) & (pts <= hi), axis=1)] for pts in checked]
+            inside = [in_box(pts, workspace) for pts in checked]
+            cropped = [pts[keep] for pts, keep in zip(checked, inside)]
+            if clear_outside_workspace:
+                outside = [pts[~keep] if not keep.all() else None for pts, keep in zip(checked, inside)]
         runnable = [i for i, pts in enumerate(cropped) if len(pts) >= self.min_points]
         n_in = self.model.config.num_points
         prepared, centres = {}, {}
@@ -329,6 +359,7 @@ class Detector:
                     prepared[i],
                     to_input,
                     cloud,
+                    outside[i],
                     top_k,
                     max_opening,
                     collision_budget,
@@ -356,6 +387,7 @@ class Detector:
         net_points: np.ndarray,
         to_input,
         cloud,
+        outside,
         top_k: int,
         max_opening,
         collision_budget,
@@ -366,8 +398,9 @@ class Detector:
         input frame with their widths; and the seconds spent on collision tests.
 
         Order: max_opening drops candidates before NMS (a grasp too wide for the hand suppresses
-        nothing); NMS; then the collision test on the survivors (`cloud` is the whole posted
-        cloud, or None for no test). Greedy NMS fed in score order keeps exactly what full NMS
+        nothing); NMS; then the tests on the survivors: collision (`cloud` is the whole posted
+        cloud, or None for no test) and closing region (`outside`: the points outside the
+        workspace, or None for no test). Greedy NMS fed in score order keeps exactly what full NMS
         keeps, so the candidates go through the filters a block at a time, and the search stops
         as soon as top_k pass: no over-fetch factor, no fewer than top_k when that many pass among
         the MAX_SEARCH best, and no work on the candidates after the last one needed.
@@ -380,26 +413,28 @@ class Detector:
             )
             log.warning("dropped %d non-finite grasp candidates from the network", int((~finite).sum()))
             cand = cand[np.flatnonzero(finite)]
-        if max_opening is None and cloud is None:
+        tests = [c for c in (cloud, outside) if c is not None]
+        if max_opening is None and not tests:
             kept = cand[nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)]
             kept.width = required_opening(net_points, kept, self.gripper, WIDTH_MARGIN)
             return kept.transformed(*to_input), 0.0
         ranked = cand[best_first(cand.score, MAX_SEARCH)[0][:MAX_SEARCH]]  # a partial sort: as sorted_by_score
         width = np.full(len(ranked), np.nan)
-        # Collision tests allowed: each costs one test per posted point.
-        tests_left = len(ranked) if cloud is None or collision_budget is None else collision_budget // len(cloud)
+        # Grasps that may be tested: each costs one test per point tested against.
+        n_tested = sum(map(len, tests))
+        tests_left = len(ranked) if not tests or collision_budget is None else collision_budget // max(1, n_tested)
         opening = max_opening if max_opening is not None else self.gripper.max_opening
         nms = GreedyNMS(nms_distance, nms_angle_deg)
         kept: list[int] = []
         pending = np.zeros(0, dtype=np.int64)  # NMS survivors not yet collision-tested, best first
-        collision_s, start, index, tested = 0.0, 0, None, 0
+        collision_s, start, in_input, tested = 0.0, 0, None, 0
         while len(kept) < top_k and start < len(ranked):
             block = np.arange(start, min(start + SEARCH_BLOCK, len(ranked)))
             start = block[-1] + 1
             if max_opening is not None:
                 width[block] = required_opening(net_points, ranked[block], self.gripper, WIDTH_MARGIN)
                 block = block[width[block] <= max_opening]
-            if cloud is None:  # every survivor is kept: the search ends with the top_k-th
+            if not tests:  # every survivor is kept: the search ends with the top_k-th
                 survivors = block[nms.keep(ranked.position[block], ranked.rotation[block], top_k - len(kept))]
                 kept.extend(survivors.tolist())
                 continue
@@ -411,11 +446,17 @@ class Detector:
                 continue
             todo, pending = pending[:tests_left], pending[tests_left:]
             t0 = time.perf_counter()
-            if index is None:  # one k-d tree, over the points within reach of any of the ranked candidates
+            if in_input is None:  # one k-d tree per test, over the points within reach of the ranked candidates
                 in_input = ranked.transformed(*to_input)
+                region = (in_input.position.min(0), in_input.position.max(0))
                 reach = body_reach(self.gripper, opening)
-                index = CloudIndex(cloud, (in_input.position.min(0), in_input.position.max(0)), reach)
-            hits = index.collides(in_input[todo], self.gripper, opening=opening)
+                body = None if cloud is None else CloudIndex(cloud, region, reach)
+                between = None if outside is None else CloudIndex(outside, region, reach)
+            hits = np.zeros(len(todo), dtype=bool)
+            if body is not None:
+                hits |= body.collides(in_input[todo], self.gripper, opening=opening)
+            if between is not None:
+                hits |= between.held(in_input[todo], self.gripper, opening=opening)
             collision_s += time.perf_counter() - t0
             tests_left -= len(todo)
             tested += len(todo)

@@ -134,13 +134,21 @@ def _body_cells(gripper: GripperSpec, opening: float | None, margin: float):
     return boxes, _cell_spheres(boxes)
 
 
+@functools.lru_cache(maxsize=64)
+def _closing_cells(gripper: GripperSpec, opening: float | None):
+    """As _body_cells, for the closing region alone."""
+    boxes = [gripper.closing_box(opening)]
+    return boxes, _cell_spheres(boxes)
+
+
 def _world(grasps: Grasps, local: np.ndarray) -> np.ndarray:
     """(M·C, 3): grasp-frame points `local` (C, 3) in the world frame, grasp-major."""
     return (grasps.position[:, None, :] + np.einsum("mij,cj->mci", grasps.rotation, local)).reshape(-1, 3)
 
 
 class CloudIndex:
-    """A cloud prepared for collision tests of many grasps (`collides`), built once per cloud.
+    """A cloud prepared for collision tests of many grasps (`collides`; `held`, for the closing region
+    alone), built once per cloud.
 
     A k-d tree over the points: each box of the gripper is cut into cells of at most SPHERE_CELL;
     a point within the sphere inside a cell is a hit and no point within the spheres around the
@@ -198,13 +206,21 @@ class CloudIndex:
         self, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = None, margin: float = 0.0
     ) -> np.ndarray:
         """(M,) bool: as gripper_collides(the points, grasps, gripper, opening, margin)."""
-        boxes, (centres, outer, inner) = _body_cells(gripper, opening, margin)
+        return self._in_boxes(grasps, _body_cells(gripper, opening, margin))
+
+    def held(self, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = None) -> np.ndarray:
+        """(M,) bool: some point lies in the grasp's closing region, as closing_region_mask(...).any(1)."""
+        return self._in_boxes(grasps, _closing_cells(gripper, opening))
+
+    def _in_boxes(self, grasps: Grasps, cells) -> np.ndarray:
+        """(M,) bool: some point lies in one of the boxes of `cells` (_body_cells' form) in the grasp's frame."""
+        boxes, (centres, outer, inner) = cells
         out = np.zeros(len(grasps), dtype=bool)
         finite = np.flatnonzero(np.isfinite(grasps.position).all(1) & np.isfinite(grasps.rotation).all((1, 2)))
         if len(self.points) == 0 or len(finite) == 0:
             return out  # a non-finite grasp has no coordinates that lie in a box
         if len(finite) < len(grasps):
-            out[finite] = self.collides(grasps[finite], gripper, opening, margin)
+            out[finite] = self._in_boxes(grasps[finite], cells)
             return out
         if inner > 0:
             out |= self._any_within(grasps, centres, inner)  # a point well inside a box: a hit

@@ -73,6 +73,14 @@ class DetectOptions(BaseModel):
         "points × top_k may not exceed GDN_MAX_COLLISION_TESTS (default 10,000,000) per request, "
         "shared equally by the clouds of a batch.",
     )
+    clear_outside_workspace: bool = Field(
+        False,
+        description="Drop grasps whose closing region (the space between the fingers, opened to max_opening) "
+        "holds a posted point outside the workspace box: what the crop marks as not for grasping, such as a "
+        "bin's walls or the table, so the fingers never close on it. With the default box nothing lies "
+        "outside; points removed by remove_table are gone and not counted. Shares collision_check's budget: "
+        "the points tested (all posted points for collision_check, those outside the box for this) × top_k.",
+    )
     max_opening: float | None = Field(
         None,
         gt=0,

@@ -84,6 +84,16 @@ def test_cloud_index_with_a_region_answers_alike():
     np.testing.assert_array_equal(gripper_collides(on_face, face), reference_gripper_collides(on_face, face))
 
 
+def test_held_is_the_closing_region_mask():
+    cloud = box_scene(4000, seed=12).astype(np.float64)
+    g = grasps_near(cloud, 200, 13)
+    index = CloudIndex(cloud, (g.position.min(0), g.position.max(0)), body_reach(G))
+    for opening in (None, 0.04):
+        ref = closing_region_mask(cloud, g, G, opening).any(1)
+        assert 0.05 < ref.mean() < 0.95  # both answers occur
+        np.testing.assert_array_equal(index.held(g, G, opening), ref)
+
+
 def test_collides_edge_cases():
     cloud = box_scene(2000, seed=9).astype(np.float64)
     far = Grasps(np.full((5, 3), 3.0), np.tile(np.eye(3), (5, 1, 1)), G.max_opening, 1.0)  # no point in reach

@@ -14,7 +14,7 @@ from model.detector import (
     rotation_to_z,
 )
 from model.geometry import Grasps, rotation_distance
-from model.gripper import DEFAULT_GRIPPER, gripper_collides
+from model.gripper import DEFAULT_GRIPPER, closing_region_mask, gripper_collides
 from model.network import GDN, knn, knn_dense, knn_kdtree, named_config
 
 
@@ -115,6 +115,41 @@ def test_collision_check_cost_is_bounded(detector):
     d = detector.detect(pts, top_k=10, collision_check=True, max_collision_tests=5000)  # room for exactly 10 tests
     assert len(d.grasps) <= 10
     assert len(detector.detect(pts, top_k=10, max_collision_tests=1).grasps) == 10  # no collision check, no cost
+
+
+def test_clear_outside_workspace_drops_exactly_the_grasps_that_hold_an_outside_point(detector):
+    # A wall beside the object, outside the box: the network never sees it, the fingers may not close on it.
+    pts = cloud(seed=10)
+    rng = np.random.default_rng(1)
+    wall = np.column_stack([rng.uniform(0.045, 0.055, 2000), rng.uniform(-0.1, 0.1, 2000), rng.uniform(0, 0.1, 2000)])
+    scene = np.concatenate([pts, wall])
+    box = ([-0.2, -0.2, -0.2], [0.045, 0.2, 0.2])
+    outside = scene[~np.all((scene >= box[0]) & (scene <= box[1]), axis=1)]
+    top_k = 10
+    clear = detector.detect(scene, top_k=top_k, workspace=box, clear_outside_workspace=True)
+    ranked = detector.detect(scene, top_k=60, workspace=box).grasps
+    holds = closing_region_mask(outside, ranked).any(1)
+    assert holds[: np.flatnonzero(~holds)[top_k - 1]].any(), "the wall should lie between some grasps' fingers"
+    np.testing.assert_allclose(clear.grasps.position, ranked[np.flatnonzero(~holds)[:top_k]].position, atol=1e-9)
+    # The box's outside is all it tests: without a box, or with the option off, the same scene's grasps hold the wall.
+    assert_same_grasps(
+        detector.detect(scene, top_k=top_k, clear_outside_workspace=True).grasps,
+        detector.detect(scene, top_k=top_k).grasps,
+        atol=1e-9,
+    )
+    # Its cost is the outside points × top_k, within the collision budget.
+    n = len(outside) * top_k
+    with pytest.raises(DetectorInputError, match="clear_outside_workspace on"):
+        detector.detect(scene, top_k=top_k, workspace=box, clear_outside_workspace=True, max_collision_tests=n - 1)
+    with pytest.raises(DetectorInputError, match="collision_check and clear_outside_workspace"):
+        detector.detect(
+            scene,
+            top_k=top_k,
+            workspace=box,
+            collision_check=True,
+            clear_outside_workspace=True,
+            max_collision_tests=len(scene) * top_k,
+        )
 
 
 @pytest.mark.parametrize(
@@ -226,9 +261,9 @@ def test_non_finite_candidates_are_dropped_before_selection(detector, field, cap
     getattr(broken, field)[bad] = np.inf if field == "score" else np.nan
     frame = (np.eye(3), np.zeros(3))
     for cloud, max_opening in ((None, None), (net_points, 0.06)):
-        got, _ = detector._select(broken, net_points, frame, cloud, 20, max_opening, None, 0.02, 30.0)
+        got, _ = detector._select(broken, net_points, frame, cloud, None, 20, max_opening, None, 0.02, 30.0)
         expected, _ = detector._select(
-            cand[np.setdiff1d(np.arange(n), bad)], net_points, frame, cloud, 20, max_opening, None, 0.02, 30.0
+            cand[np.setdiff1d(np.arange(n), bad)], net_points, frame, cloud, None, 20, max_opening, None, 0.02, 30.0
         )
         assert len(got) == len(expected) > 0
         for key in ("position", "rotation", "width", "score"):
@@ -304,7 +339,7 @@ def test_selection_equals_its_definition_with_the_previous_implementation(detect
     to_input = (rotation_to_z([0.2, 0.1, 1.0]).T, np.array([0.3, -0.2, 0.1]))
     cloud_in = scene @ to_input[0].T + to_input[1]  # the posted cloud, in the input frame
     top_k = 30
-    got, _ = detector._select(cand, net_points, to_input, cloud_in, top_k, max_opening, None, 0.02, 5.0)
+    got, _ = detector._select(cand, net_points, to_input, cloud_in, None, top_k, max_opening, None, 0.02, 5.0)
 
     ranked = cand.sorted_by_score()
     width = reference_required_opening(net_points, ranked, DEFAULT_GRIPPER, WIDTH_MARGIN)

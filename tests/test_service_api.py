@@ -14,7 +14,7 @@ import pytest
 from conftest import REPO, box_scene
 
 from model.geometry import Grasps, quaternion_to_matrix
-from model.gripper import DEFAULT_GRIPPER, gripper_collides
+from model.gripper import DEFAULT_GRIPPER, closing_region_mask, gripper_collides
 
 CLOUD = box_scene(2048, seed=0)
 
@@ -149,6 +149,24 @@ def test_collision_check_drops_exactly_the_colliding_grasps(http):
     assert len(checked) == top_k
     np.testing.assert_allclose(checked.position, expected.position, atol=1e-9)
     assert not gripper_collides(CLOUD, checked, DEFAULT_GRIPPER).any()
+
+
+def test_clear_outside_workspace_drops_exactly_the_grasps_that_would_close_on_a_bin_wall(http):
+    # A bin's wall 1-1.5 cm from the box's +x face, left out by the crop: a hand closing along x would hold it.
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(0.04, 0.045, 600), rng.uniform(-0.1, 0.1, 600), rng.uniform(0.0, 0.06, 600)])
+    scene = np.concatenate([CLOUD, wall.astype(np.float32)])
+    lo, hi = [-1.0, -1.0, -1.0], [0.035, 1.0, 1.0]
+    top_k = 20
+    clear = as_grasps(
+        detect(http, scene, top_k=top_k, workspace_min=lo, workspace_max=hi, clear_outside_workspace=True)
+    )
+    candidates = as_grasps(detect(http, scene, top_k=100, workspace_min=lo, workspace_max=hi))
+    outside = scene[~np.all((scene >= np.float32(lo)) & (scene <= np.float32(hi)), axis=1)]
+    holds = closing_region_mask(outside, candidates, DEFAULT_GRIPPER).any(1)
+    assert holds[: np.flatnonzero(~holds)[top_k - 1]].any(), "some candidates should hold wall points"
+    assert len(clear) == top_k
+    np.testing.assert_allclose(clear.position, candidates[np.flatnonzero(~holds)[:top_k]].position, atol=1e-9)
 
 
 def test_max_opening_limits_widths(http):

@@ -7,8 +7,10 @@ workspace crop above the table top, so the network sees the objects only while i
 check (collision_check=true: the gripper body, opened to the maximum, against every posted point)
 also tests the hand against the visible table and the other objects. Client side, with the same
 collision test (model.gripper), grasps are dropped whose approach points upwards (the hand would
-come from below the table) or whose straight approach from the pre-grasp pose hits the cloud; with
---clear-environment (not the paper's protocol), also those whose open fingers hold a table or tray point.
+come from below the table) or whose straight approach from the pre-grasp pose hits the cloud. With
+--clear-environment (not the paper's protocol), a clutter scene's crop is the tray's inside and the
+service is asked for clear_outside_workspace: no grasp holds a point of the table or the tray between
+its open fingers.
 The sim gripper of the world executes the first feasible grasp in the service's ranking.
 Each attempt also takes a picture for the report (`Attempt.picture`); the task keeps the ones
 the report needs (`save_picture`).
@@ -39,6 +41,9 @@ TABLE_MARGIN = 0.10  # m: table points kept around the objects' footprint (where
 TABLE_POINTS = 3000  # at most this many table points posted (~4 mm apart over the footprint)
 MAX_APPROACH_UP = 0.0  # approach · z above this means the hand comes from below the table
 COLLISION_MARGIN = LabelParams().collision_margin  # the margin the ground-truth labels keep, 2 mm
+# m: --clear-environment's crop stays this far inside the tray's walls, so their inner faces, seen with
+# depth noise, fall outside it
+TRAY_CROP_MARGIN = 0.003
 PICTURE_SIZE = (640, 480)  # pixels of a report picture
 # What a failed attempt records of how it failed, beside its reason (`Attempt`); a clutter row carries them too
 FAILURE_DETAILS = ("touched", "contact_unseen_by", "closed_on")
@@ -160,15 +165,30 @@ def clear_environment_param(args) -> dict:
     return {"clear_environment": True} if args.clear_environment else {}
 
 
-def feasible_grasps(
-    cloud: np.ndarray, environment: np.ndarray, grasps: Grasps, backoff: float, clear_environment: bool
-) -> np.ndarray:
+def detect_options(sc, clear_environment: bool) -> dict:
+    """The service's options for an attempt in scene `sc`: the collision check, and a crop above the table
+    top, so the network sees the objects (and a tray's walls) only. With clear_environment, a tray's scene is
+    cropped to the tray's inside and the service drops grasps whose open fingers hold a point outside the
+    crop: the table, the walls."""
+    lo, hi = camera.WORKSPACE
+    box_min, box_max = [lo[0], lo[1], camera.TABLE_CLEARANCE], hi.tolist()
+    if not clear_environment:
+        return {"collision_check": True, "workspace_min": box_min, "workspace_max": box_max}
+    if sc.tray is not None:
+        half = scene.TRAY_INNER_HALF - TRAY_CROP_MARGIN
+        box_min[:2], box_max[:2] = [-half, -half], [half, half]
+    return {
+        "collision_check": True,
+        "clear_outside_workspace": True,
+        "workspace_min": box_min,
+        "workspace_max": box_max,
+    }
+
+
+def feasible_grasps(cloud: np.ndarray, grasps: Grasps, backoff: float) -> np.ndarray:
     """Indices, in ranking order, of the grasps the sim gripper may execute: the approach does not point
-    upwards and the straight approach is free of the posted `cloud`; with clear_environment, also no
-    point of the `environment` (table and tray points) lies between the open fingers."""
+    upwards and the straight approach is free of the posted `cloud`."""
     ok = (grasps.approach[:, 2] <= MAX_APPROACH_UP) & approach_clear(cloud, grasps, backoff)
-    if clear_environment and len(environment):
-        ok &= ~closing_region_mask(environment, grasps).any(axis=1)
     return np.flatnonzero(ok)
 
 
@@ -190,15 +210,8 @@ def attempt(ctx: dict, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int,
 
     if len(objects) < min_points:
         return nothing_executed("too_few_points")
-    lo, hi = camera.WORKSPACE
     cloud = np.concatenate([objects, table])
-    det = client.detect(
-        cloud,
-        top_k=top_k,
-        collision_check=True,
-        workspace_min=[lo[0], lo[1], camera.TABLE_CLEARANCE],
-        workspace_max=hi,
-    )
+    det = client.detect(cloud, top_k=top_k, **detect_options(sc, ctx["clear_environment"]))
     out.timings["detect_s"].append(det.latency_s)
     g = det.grasps
     out.cloud, out.grasps = cloud, g
@@ -206,7 +219,7 @@ def attempt(ctx: dict, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int,
     if len(g) == 0:
         return nothing_executed("no_grasp_detected")
     out.grasp_sent = grasp_dict(g, 0)
-    feasible = feasible_grasps(cloud, table, g, hand.params.backoff, ctx["clear_environment"])
+    feasible = feasible_grasps(cloud, g, hand.params.backoff)
     out.n_feasible = len(feasible)
     if len(feasible) == 0:
         return nothing_executed("no_feasible_grasp")

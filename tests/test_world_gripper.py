@@ -162,18 +162,40 @@ def test_the_hand_must_clear_the_tray_walls(tray):
         sc.close()
 
 
-def test_clear_environment_drops_grasps_whose_fingers_hold_a_tray_point():
+def test_clear_environment_crops_a_tray_scene_to_its_inside_and_asks_the_service_to_clear_the_rest():
     import argparse
 
-    from evaluator.grasping import clear_environment_param, feasible_grasps
+    from evaluator.grasping import clear_environment_param, detect_options, render_scene_cloud
 
-    # Two top-down grasps; a block of tray points sits between the open fingers of the first only,
-    # clear of its body (the fingers stand at ±4.9 cm).
-    g = Grasps(np.array([[0.0, 0.0, 0.05], [0.3, 0.0, 0.05]]), np.stack([TOP_DOWN] * 2), np.full(2, 0.05), np.ones(2))
-    tray = np.stack(np.meshgrid(*[np.linspace(-0.004, 0.004, 3)] * 3), -1).reshape(-1, 3) + [0.0, 0.03, 0.05]
-    objects = np.array([[0.0, -0.01, 0.05], [0.3, 0.0, 0.05]])
-    assert feasible_grasps(objects, tray, g, 0.05, clear_environment=False).tolist() == [0, 1]
-    assert feasible_grasps(objects, tray, g, 0.05, clear_environment=True).tolist() == [1]
+    sc = scene.empty_scene(seed=0, tray=True)
+    try:
+        # A box 1 cm from a wall: its points stay inside the crop, every wall and table point falls outside.
+        make_box(sc.client, (0.02, 0.02, 0.02), (scene.TRAY_INNER_HALF - 0.03, 0.0, 0.02))
+        objects, _, environment = render_scene_cloud(
+            sc.client, scene.tray_views(1, seed=3)[0], seed=0, walls=(sc.tray,)
+        )
+        walls = environment[environment[:, 2] > 0.005]
+        assert len(objects) > 100 and len(walls) > 100
+        opts = detect_options(sc, clear_environment=True)
+        assert opts["clear_outside_workspace"] and opts["collision_check"]
+
+        def inside(pts, o):
+            return np.all((pts >= np.float32(o["workspace_min"])) & (pts <= np.float32(o["workspace_max"])), axis=1)
+
+        assert inside(objects, opts).all() and not inside(environment, opts).any()
+        # The protocol's crop keeps the walls in the network's view and asks for no closing-region test.
+        protocol = detect_options(sc, clear_environment=False)
+        assert "clear_outside_workspace" not in protocol and inside(walls, protocol).all()
+    finally:
+        sc.close()
+    # Without a tray only the table lies outside, as in the protocol's crop.
+    sc = scene.empty_scene(seed=0)
+    try:
+        opts = detect_options(sc, clear_environment=True)
+        protocol = detect_options(sc, clear_environment=False)
+        assert (opts["workspace_min"], opts["workspace_max"]) == (protocol["workspace_min"], protocol["workspace_max"])
+    finally:
+        sc.close()
     # The run parameter exists only when asked for: folders run without it resume unchanged.
     assert clear_environment_param(argparse.Namespace(clear_environment=False)) == {}
     assert clear_environment_param(argparse.Namespace(clear_environment=True)) == {"clear_environment": True}

@@ -161,3 +161,46 @@ def test_builder_resumes_after_being_killed_and_records_a_broken_mesh(tmp_path):
     # A folder built with other per-object parameters is refused.
     with pytest.raises(SystemExit, match="other parameters"):
         build_dataset.build(build_dataset.parse_args([*args[:-2], "--label-param", "max_bad=51"]))
+
+
+def test_a_rebuild_takes_its_labels_from_the_label_store_and_gives_the_same_files(tmp_path, monkeypatch):
+    from evaluator.world import export_labels
+
+    meshes = tmp_path / "meshes"
+    make_object_folder(meshes)
+    (meshes / "broken.obj").unlink()
+
+    def build(out, cache, *extra):
+        monkeypatch.setenv("GDN_WORLD_CACHE", str(cache))
+        args = ["--out", str(out), "--objects", str(meshes), "--scale", "1.0", "--views", "2"]
+        args += ["--max-view-points", "128", *sum((["--label-param", q] for q in [*QUICK, *extra]), [])]
+        return build_dataset.build(build_dataset.parse_args(args))
+
+    def judged(cache):  # label files the build judged in physics and cached
+        return sorted(f.name for f in (cache / "labels").glob("*.npz"))
+
+    first = build(tmp_path / "a", tmp_path / "cache_a")
+    assert len(judged(tmp_path / "cache_a")) == 2
+    store = tmp_path / "store"
+    result = export_labels.export(tmp_path / "a", store / "a.npz")
+    assert result == {"exported": 2, "missing": []}
+
+    # Elsewhere: another folder for the meshes (the store names an object by its bytes), an empty cache.
+    moved = tmp_path / "elsewhere"
+    meshes.rename(moved)
+    meshes = moved
+    monkeypatch.setenv("GDN_LABEL_STORE", str(store))
+    again = build(tmp_path / "b", tmp_path / "cache_b")
+    assert judged(tmp_path / "cache_b") == [], "the labels should come from the store"
+    assert [o["n_good"] for o in again["objects"]] == [o["n_good"] for o in first["objects"]]
+    for name in ("box_a", "box_b"):
+        with (
+            np.load(tmp_path / "a" / "objects" / f"{name}.npz") as a,
+            np.load(tmp_path / "b" / "objects" / f"{name}.npz") as b,
+        ):
+            assert a.files == b.files
+            for key in a.files:
+                np.testing.assert_array_equal(a[key], b[key])
+    # Other label parameters name other entries: judged anew, not taken from the store.
+    build(tmp_path / "c", tmp_path / "cache_c", "physics_bad=9")
+    assert len(judged(tmp_path / "cache_c")) == 2

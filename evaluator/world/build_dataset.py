@@ -119,10 +119,18 @@ def select_objects(args) -> list[tuple]:
     return [(specs[n], k) for k in wanted for n in chosen[k]]
 
 
+def object_label_params(params: dict, name: str, seed: int):
+    """The LabelParams an object of a folder with these build params is labelled with (its own seed)."""
+    from .labels import LabelParams
+
+    fields = {k: v for k, v in params["labels"].items() if k in LabelParams.__dataclass_fields__}
+    return LabelParams(**(fields | {"seed": object_seed(seed, name)}))
+
+
 def build_object(spec, split: str, out: str, params: dict, seed: int) -> dict:
     """Builds one object's file; returns its manifest record or {"name", "reason"} on failure."""
     from . import camera, objects, scene
-    from .labels import LabelParams, cached_labels
+    from .labels import cached_labels
 
     s = object_seed(seed, spec.name)
     sc = None
@@ -134,8 +142,7 @@ def build_object(spec, split: str, out: str, params: dict, seed: int) -> dict:
             raise objects.BrokenMeshError(
                 f"{spec.name}: did not come to rest in the workspace (pose {np.round(pose[:3], 3).tolist()})"
             )
-        lp = {k: v for k, v in params["labels"].items() if k in LabelParams.__dataclass_fields__}
-        labels = cached_labels(model, pose, LabelParams(**(lp | {"seed": s})))
+        labels = cached_labels(model, pose, object_label_params(params, spec.name, seed))
         views = camera.views_around(pose[:3], params["n_views"], seed=s)
         noise = params["depth_noise_sigma_at_1m"]
         clouds = camera.render_views(

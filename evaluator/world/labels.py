@@ -41,9 +41,12 @@ settings and LABELLER_VERSION (same seed, same labels).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
+import os
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -58,7 +61,7 @@ from model.gripper import (
     in_closing_region,
 )
 
-from .objects import ObjectModel, cache_dir, spec_key
+from .objects import ObjectModel, ObjectSpec, cache_dir, content_key, spec_key
 from .scene import object_pose_matrix
 
 LABELLER_VERSION = 5  # part of every cache key: bump whenever labels would change (5: verified by physics)
@@ -429,16 +432,12 @@ def physics_settings() -> dict:
     return {"physics": constants, "execution": asdict(ExecutionParams())}
 
 
-def cached_labels(
-    model: ObjectModel, pose: np.ndarray, params: LabelParams = LabelParams(), gripper: GripperSpec = DEFAULT_GRIPPER
-) -> Labels:
-    """object_labels, cached on disk per object, pose, parameters, gripper, physics settings and
-    LABELLER_VERSION."""
+def _labels_key(object_key: str, pose: np.ndarray, params: LabelParams, gripper: GripperSpec, decimals: int) -> str:
     # "grasp_npz": files before Grasps.to_npz's layout had other keys, so they are not looked up.
     blob = json.dumps(
         [
-            spec_key(model.spec),
-            np.round(pose, 9).tolist(),
+            object_key,
+            np.round(pose, decimals).tolist(),
             params.to_dict(),
             gripper.to_dict(),
             physics_settings() if params.physics else None,
@@ -446,17 +445,81 @@ def cached_labels(
             "grasp_npz",
         ]
     )
-    path = cache_dir() / "labels" / f"{model.name}-{hashlib.sha256(blob.encode()).hexdigest()[:16]}.npz"
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def cache_path(spec: ObjectSpec, pose: np.ndarray, params: LabelParams, gripper: GripperSpec = DEFAULT_GRIPPER) -> Path:
+    """The local cache's file of these labels (written by cached_labels)."""
+    return cache_dir() / "labels" / f"{spec.name}-{_labels_key(spec_key(spec), pose, params, gripper, 9)}.npz"
+
+
+def store_key(spec: ObjectSpec, pose: np.ndarray, params: LabelParams, gripper: GripperSpec = DEFAULT_GRIPPER) -> str:
+    """The label store's name of these labels: from the mesh's bytes (objects.content_key), not its path, and
+    the resting pose to the micrometre, so a rebuild on another machine finds them."""
+    return f"{spec.name}-{_labels_key(content_key(spec), pose, params, gripper, 6)}"
+
+
+LABEL_FIELDS = (
+    "grasp_position",
+    "grasp_rotation",
+    "grasp_width",
+    "grasp_score",
+    "grasp_good",
+    "n_candidates",
+    "n_executed",
+)
+
+
+def label_arrays(labels: Labels) -> dict[str, np.ndarray]:
+    """The arrays of a cache file or a store entry (LABEL_FIELDS)."""
+    arrays = labels.grasps.to_npz() | {"grasp_good": labels.good}
+    return arrays | {"n_candidates": np.asarray(labels.n_candidates), "n_executed": np.asarray(labels.n_executed)}
+
+
+def _labels_from(arrays, source: str) -> Labels:
+    grasps = Grasps.from_npz(arrays, source=source)
+    return Labels(grasps, np.asarray(arrays["grasp_good"]), int(arrays["n_candidates"]), int(arrays["n_executed"]))
+
+
+def label_store() -> Path:
+    """The committed labels: evaluator/data/labels, or $GDN_LABEL_STORE (export_labels writes its bundles)."""
+    return Path(os.environ.get("GDN_LABEL_STORE", Path(__file__).resolve().parents[1] / "data" / "labels"))
+
+
+@functools.lru_cache(maxsize=8)
+def _store_index(store: str) -> dict[str, Path]:
+    """{entry name: its bundle} over the store's bundles; read once per process (bundles are only added)."""
+    index = {}
+    for bundle in sorted(Path(store).glob("*.npz")):
+        with np.load(bundle) as z:
+            index |= {name.partition("/")[0]: bundle for name in z.files}
+    return index
+
+
+def stored_labels(
+    spec: ObjectSpec, pose: np.ndarray, params: LabelParams, gripper: GripperSpec = DEFAULT_GRIPPER
+) -> Labels | None:
+    """These labels from the label store, or None when it lacks them."""
+    key = store_key(spec, pose, params, gripper)
+    bundle = _store_index(str(label_store())).get(key)
+    if bundle is None:
+        return None
+    with np.load(bundle) as z:
+        return _labels_from({f: z[f"{key}/{f}"] for f in LABEL_FIELDS}, f"{bundle}:{key}")
+
+
+def cached_labels(
+    model: ObjectModel, pose: np.ndarray, params: LabelParams = LabelParams(), gripper: GripperSpec = DEFAULT_GRIPPER
+) -> Labels:
+    """object_labels, cached on disk per object, pose, parameters, gripper, physics settings and
+    LABELLER_VERSION: from the local cache, else the committed label store, else judged now (and cached)."""
+    path = cache_path(model.spec, pose, params, gripper)
     if path.exists():
         with np.load(path) as z:
-            grasps = Grasps.from_npz(z, source=str(path))
-            return Labels(grasps, z["grasp_good"], int(z["n_candidates"]), int(z["n_executed"]))
+            return _labels_from(z, str(path))
+    stored = stored_labels(model.spec, pose, params, gripper)
+    if stored is not None:
+        return stored
     labels = object_labels(model, pose, params, gripper)
-    savez_atomic(
-        path,
-        **labels.grasps.to_npz(),
-        grasp_good=labels.good,
-        n_candidates=labels.n_candidates,
-        n_executed=labels.n_executed,
-    )
+    savez_atomic(path, **label_arrays(labels))
     return labels

@@ -181,6 +181,15 @@ def cache_dir() -> Path:
     return d
 
 
+def content_key(spec: ObjectSpec) -> str:
+    """As spec_key, but from the mesh file's bytes instead of its path and size: the same object on any
+    machine, wherever its file lies (the committed label store's key, labels.stored_labels)."""
+    path = Path(spec.mesh_path)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+    blob = json.dumps([spec.to_dict() | {"mesh_path": digest}, GEOMETRY_VERSION], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
 def spec_key(spec: ObjectSpec) -> str:
     """A short hash naming everything derived from this spec (name, file, scale, mass)."""
     stat = Path(spec.mesh_path).stat() if Path(spec.mesh_path).exists() else None

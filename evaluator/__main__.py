@@ -118,8 +118,9 @@ def _clear_environment(p):
     p.add_argument(
         "--clear-environment",
         action="store_true",
-        help="also drop grasps whose open fingers hold a point of the table or the tray (the client knows "
-        "them): the fingers would close on it. Not the paper's protocol, nor the headline figures'",
+        help="crop a clutter scene to the tray's inside and ask the service to drop grasps whose open fingers "
+        "hold a point outside the crop (clear_outside_workspace): the table, the tray's walls, which the "
+        "fingers would close on. Not the paper's protocol, nor the headline figures'",
     )
 
 

@@ -13,7 +13,9 @@ then select, as VGN does):
 5. selection (`_select`): candidates best first; with max_opening those needing a wider opening
    are dropped; greedy NMS; with collision_check those whose open gripper contains a point of
    the whole posted cloud (also outside the workspace) are dropped, and with
-   clear_outside_workspace those whose open fingers hold a point outside it; the first top_k survivors,
+   clear_outside_workspace those whose open fingers hold a point outside it; when no candidate
+   passes the collision check, the candidates moved back along their approach by 1, 2, then 3 cm
+   are tried (`_backed_off`, Detection.backed_off); the first top_k survivors,
    with their widths. Everything but the network's output is undone on the grasps, which come
    back in the frame of the input points.
 """
@@ -32,7 +34,7 @@ from .c2f import decode_volume
 from .checkpoint import WEIGHTS, load_checkpoint
 from .data import resample_indices
 from .geometry import SAME_GRASP_ANGLE_DEG, SAME_GRASP_DISTANCE, Grasps
-from .gripper import CloudIndex, GripperSpec, body_reach, required_opening
+from .gripper import CloudIndex, GripperSpec, body_reach, closing_region_mask, required_opening
 from .network import GDN
 from .nms import GreedyNMS, best_first, nms_indices
 
@@ -47,6 +49,10 @@ MAX_SEARCH = 4096
 # Clouds per network pass in detect_batch: on CPU a pass over more is slower per cloud than one
 # pass per cloud (bench/bench_service.py, batch against single requests).
 NETWORK_CHUNK = 1
+# With collision_check, when no candidate is free: moved back along their approach by these (m), one after the
+# other, keeping those that still hold this many of the network's points between the fingers (_backed_off).
+BACKOFF_STEPS = (0.01, 0.02, 0.03)
+MIN_HELD_POINTS = 10
 # Candidates taken through the filters at a time: NMS's block, and few enough that a search that
 # ends early does little work past the last grasp it needed.
 SEARCH_BLOCK = 128
@@ -81,6 +87,7 @@ class Detection:
     points_in_workspace: int
     points_used: int  # given to the network (resampled to its input size); 0 when the workspace held too few
     timings: dict = field(default_factory=dict)  # preprocess_s, network_s, decode_nms_s, collision_s
+    backed_off: float = 0.0  # m the grasps were moved back along their approach (Detector._backed_off); 0: not
 
 
 def in_box(points: np.ndarray, box) -> np.ndarray:
@@ -338,6 +345,7 @@ class Detector:
             prepared[i] = pts - centres[i]
         t1 = time.perf_counter()
         grasps = {i: Grasps.empty() for i in range(len(clouds))}
+        backed_off = dict.fromkeys(range(len(clouds)), 0.0)
         network_s = collision_s = 0.0
         m = self.model.config.num_grasp_points
         for start in range(0, len(runnable), NETWORK_CHUNK):
@@ -367,6 +375,20 @@ class Detector:
                     nms_angle_deg,
                 )
                 collision_s += seconds
+                if collision_check and len(grasps[i]) == 0:
+                    grasps[i], seconds, backed_off[i] = self._backed_off(
+                        cand,
+                        prepared[i],
+                        to_input,
+                        cloud,
+                        outside[i],
+                        top_k,
+                        max_opening,
+                        collision_budget,
+                        nms_distance,
+                        nms_angle_deg,
+                    )
+                    collision_s += seconds
         # Every detection of a batch reports the batch's times.
         timings = {
             "preprocess_s": t1 - t0,
@@ -376,10 +398,35 @@ class Detector:
         }
         return [
             Detection(
-                grasps[i], len(checked[i]), len(cropped[i]), len(cropped[i]) if i in prepared else 0, dict(timings)
+                grasps[i],
+                len(checked[i]),
+                len(cropped[i]),
+                len(cropped[i]) if i in prepared else 0,
+                dict(timings),
+                backed_off[i],
             )
             for i in range(len(clouds))
         ]
+
+    def _backed_off(self, cand: Grasps, net_points: np.ndarray, to_input, cloud, outside, top_k, *options):
+        """When no candidate's open hand is clear of the cloud: (grasps, seconds, the distance they were moved).
+        The MAX_SEARCH best candidates, moved back along their approach by each of BACKOFF_STEPS in turn, through
+        the same selection (the steps share one more collision budget), keeping those that still hold
+        MIN_HELD_POINTS of the network's points between the fingers; the first step that gives any. A flat
+        object on the table is the case: the network centres the hand on it, and the fingertips would dip into
+        the table."""
+        max_opening, budget, *nms = options
+        ranked = cand[best_first(cand.score, MAX_SEARCH)[0][:MAX_SEARCH]]
+        share = None if budget is None else budget // len(BACKOFF_STEPS)
+        seconds = 0.0
+        for back in BACKOFF_STEPS:
+            moved = Grasps(ranked.position - back * ranked.approach, ranked.rotation, ranked.width, ranked.score)
+            holding = moved[np.flatnonzero(closing_region_mask(net_points, moved).sum(1) >= MIN_HELD_POINTS)]
+            kept, t = self._select(holding, net_points, to_input, cloud, outside, top_k, max_opening, share, *nms)
+            seconds += t
+            if len(kept):
+                return kept, seconds, back
+        return Grasps.empty(), seconds, 0.0
 
     def _select(
         self,

@@ -157,12 +157,25 @@ async def _run(request: Request, accepted: tuple[str, ...], parse, batch: bool, 
             "points_in_workspace": r.points_in_workspace,
             "points_used": r.points_used,
             "grasps": grasp_records(r.grasps, d.gripper),
-            "warnings": cloud_warnings,
+            "warnings": cloud_warnings + backed_off_warning(r.backed_off),
         }
         | ({"graspnet": graspnet_rows(r.grasps, d.gripper).tolist()} if output_format == "graspnet" else {})
         for r, cloud_warnings in zip(detections, warnings)
     ]
     return {"model": d.name, "checkpoint_hash": d.checkpoint_hash, "timings": timings}, results
+
+
+def backed_off_warning(distance: float) -> list[dict]:
+    """The `backed_off` warning of a detection whose grasps Detector moved back (none when it did not)."""
+    if not distance:
+        return []
+    return [
+        {
+            "code": "backed_off",
+            "message": f"no candidate's open hand was clear of the cloud: these grasps were moved back "
+            f"{distance * 1000:.0f} mm along their approach, and hold the object less deep between the fingers",
+        }
+    ]
 
 
 def json_response(model: type[BaseModel], payload: dict) -> Response:

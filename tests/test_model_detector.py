@@ -152,6 +152,36 @@ def test_clear_outside_workspace_drops_exactly_the_grasps_that_hold_an_outside_p
         )
 
 
+def test_backed_off_moves_colliding_candidates_back_to_the_first_step_that_frees_them(detector):
+    from model.detector import BACKOFF_STEPS
+    from model.geometry import rotation_from_approach_closing
+
+    # Top-down candidates centred on a plate 8 mm thick: the fingertips, 2 cm ahead of the centre, dip into the
+    # table; moved up 1 cm they still do, 2 cm clears them with the plate's top between the fingers.
+    rng = np.random.default_rng(2)
+    plate = np.column_stack(
+        [rng.uniform(-0.025, 0.025, 800), rng.uniform(-0.02, 0.02, 800), rng.uniform(0, 0.008, 800)]
+    )
+    table = np.column_stack([rng.uniform(-0.15, 0.15, 3000), rng.uniform(-0.15, 0.15, 3000), np.zeros(3000)])
+    scene = np.concatenate([plate, table[(np.abs(table[:, 0]) > 0.025) | (np.abs(table[:, 1]) > 0.02)]])
+    n = 40  # at yaws 4.5° apart, so that NMS keeps several
+    yaw = np.deg2rad(np.arange(n) * 4.5)
+    down = np.stack([rotation_from_approach_closing([0, 0, -1.0], [np.cos(a), np.sin(a), 0]) for a in yaw])
+    cand = Grasps(np.column_stack([rng.uniform(-0.002, 0.002, (n, 2)), np.full(n, 0.004)]), down, 0.0986, rng.random(n))
+    frame = (np.eye(3), np.zeros(3))
+    assert gripper_collides(scene, cand).all()
+    first, _ = detector._select(cand, plate, frame, scene, None, 5, None, None, 0.02, 5.0)
+    assert len(first) == 0
+    got, _, back = detector._backed_off(cand, plate, frame, scene, None, 5, None, None, 0.02, 5.0)
+    assert back == BACKOFF_STEPS[1] and len(got) == 5
+    assert not gripper_collides(scene, got).any()
+    np.testing.assert_allclose(got.position[:, 2], 0.004 + back)
+    assert (closing_region_mask(plate, got).sum(1) >= 10).all()
+    # Nothing between the fingers at any step: nothing comes back.
+    far = Grasps(cand.position + [0.5, 0, 0], cand.rotation, cand.width, cand.score)
+    assert len(detector._backed_off(far, plate, frame, scene, None, 5, None, None, 0.02, 5.0)[0]) == 0
+
+
 @pytest.mark.parametrize(
     "points, match",
     [

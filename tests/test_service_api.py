@@ -169,6 +169,24 @@ def test_clear_outside_workspace_drops_exactly_the_grasps_that_would_close_on_a_
     np.testing.assert_allclose(clear.position, candidates[np.flatnonzero(~holds)[:top_k]].position, atol=1e-9)
 
 
+def test_a_flat_object_gets_grasps_backed_off_from_the_table_with_a_warning(http):
+    # A 5 mm plate: the shipped model centres the hand on it, where the fingertips dip into the table.
+    rng = np.random.default_rng(0)
+    top = np.column_stack([rng.uniform(-0.025, 0.025, 1500), rng.uniform(-0.0225, 0.0225, 1500), np.full(1500, 0.005)])
+    side = np.column_stack([np.full(200, 0.025), rng.uniform(-0.0225, 0.0225, 200), rng.uniform(0, 0.005, 200)])
+    table = np.column_stack([rng.uniform(-0.15, 0.15, (1500, 2)), np.zeros(1500)])
+    table = table[(np.abs(table[:, 0]) > 0.025) | (np.abs(table[:, 1]) > 0.0225)]
+    scene = np.concatenate([top, side, table]).astype(np.float32)
+    box = {"workspace_min": [-0.25, -0.25, 0.002], "workspace_max": [0.25, 0.25, 0.3]}
+    result = detect(http, scene, top_k=10, collision_check=True, **box)
+    assert [w["code"] for w in result["warnings"]] == ["backed_off"]
+    g = as_grasps(result)
+    assert len(g) == 10 and not gripper_collides(scene, g, DEFAULT_GRIPPER).any()
+    assert (closing_region_mask(scene[scene[:, 2] > 0.002], g, DEFAULT_GRIPPER).sum(1) >= 10).all()
+    # Without the collision check the candidates come back as they are, with no warning.
+    assert detect(http, scene, top_k=10, **box)["warnings"] == []
+
+
 def test_max_opening_limits_widths(http):
     result = detect(http, top_k=10, max_opening=0.06)
     assert len(result["grasps"]) == 10, "a narrow opening must still give top_k grasps when that many fit"

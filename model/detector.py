@@ -52,6 +52,7 @@ NETWORK_CHUNK = 1
 # With collision_check, when no candidate is free: moved back along their approach by these (m), one after the
 # other, keeping those that still hold this many of the network's points between the fingers (_backed_off).
 BACKOFF_STEPS = (0.01, 0.02, 0.03)
+MAX_COLLISION_MARGIN = 0.05  # m: a clearance beyond this would leave no grasp on most objects
 MIN_HELD_POINTS = 10
 # Candidates taken through the filters at a time: NMS's block, and few enough that a search that
 # ends early does little work past the last grasp it needed.
@@ -242,6 +243,7 @@ class Detector:
         workspace=None,
         max_opening: float | None = None,
         collision_check: bool = False,
+        collision_margin: float = 0.0,
         clear_outside_workspace: bool = False,
         max_collision_tests: int | None = None,
         nms_distance: float = SAME_GRASP_DISTANCE,
@@ -252,6 +254,11 @@ class Detector:
         if isinstance(clouds, np.ndarray) and clouds.ndim == 2:
             raise ValueError("detect_batch takes a list of (N, 3) clouds; use detect for one cloud")
         self._check_options(top_k, workspace, max_opening, nms_distance, nms_angle_deg)
+        if not (np.isfinite(collision_margin) and 0 <= collision_margin <= MAX_COLLISION_MARGIN):
+            raise DetectorInputError(
+                f"collision_margin must lie in [0, {MAX_COLLISION_MARGIN}] m, got {collision_margin!r}",
+                "collision_margin",
+            )
         rotation_to_z(up)
         for i, cloud in enumerate(clouds):
             pts = self._check(cloud, i)
@@ -287,6 +294,7 @@ class Detector:
         workspace=None,
         max_opening: float | None = None,
         collision_check: bool = False,
+        collision_margin: float = 0.0,
         clear_outside_workspace: bool = False,
         max_collision_tests: int | None = None,
         nms_distance: float = SAME_GRASP_DISTANCE,
@@ -299,6 +307,7 @@ class Detector:
         max_opening: drop grasps that need a wider opening (at most the gripper's opening).
         collision_check: drop grasps whose gripper, opened to max_opening (default: the
             gripper's), contains any point of the cloud, the points outside the workspace included.
+        collision_margin: grow the gripper's boxes by this (m) in that test: the clearance the caller wants.
         clear_outside_workspace: drop grasps whose closing region (at that opening) holds a point
             outside the workspace box: what the caller's crop marks as not for grasping (a bin's
             walls, the table), so the fingers never close on it. Without a workspace, nothing is outside.
@@ -316,6 +325,7 @@ class Detector:
             workspace=workspace,
             max_opening=max_opening,
             collision_check=collision_check,
+            collision_margin=collision_margin,
             clear_outside_workspace=clear_outside_workspace,
             max_collision_tests=max_collision_tests,
             nms_distance=nms_distance,
@@ -373,6 +383,7 @@ class Detector:
                     collision_budget,
                     nms_distance,
                     nms_angle_deg,
+                    margin=collision_margin,
                 )
                 collision_s += seconds
                 if collision_check and len(grasps[i]) == 0:
@@ -387,6 +398,7 @@ class Detector:
                         collision_budget,
                         nms_distance,
                         nms_angle_deg,
+                        margin=collision_margin,
                     )
                     collision_s += seconds
         # Every detection of a batch reports the batch's times.
@@ -408,7 +420,7 @@ class Detector:
             for i in range(len(clouds))
         ]
 
-    def _backed_off(self, cand: Grasps, net_points: np.ndarray, to_input, cloud, outside, top_k, *options):
+    def _backed_off(self, cand: Grasps, net_points: np.ndarray, to_input, cloud, outside, top_k, *options, margin=0.0):
         """When no candidate's open hand is clear of the cloud: (grasps, seconds, the distance they were moved).
         The MAX_SEARCH best candidates, moved back along their approach by each of BACKOFF_STEPS in turn, through
         the same selection (the steps share one more collision budget), keeping those that still hold
@@ -422,7 +434,9 @@ class Detector:
         for back in BACKOFF_STEPS:
             moved = Grasps(ranked.position - back * ranked.approach, ranked.rotation, ranked.width, ranked.score)
             holding = moved[np.flatnonzero(closing_region_mask(net_points, moved).sum(1) >= MIN_HELD_POINTS)]
-            kept, t = self._select(holding, net_points, to_input, cloud, outside, top_k, max_opening, share, *nms)
+            kept, t = self._select(
+                holding, net_points, to_input, cloud, outside, top_k, max_opening, share, *nms, margin=margin
+            )
             seconds += t
             if len(kept):
                 return kept, seconds, back
@@ -440,6 +454,7 @@ class Detector:
         collision_budget,
         nms_distance,
         nms_angle_deg,
+        margin: float = 0.0,
     ) -> tuple[Grasps, float]:
         """The first top_k candidates, best first, that pass the filters and survive NMS, in the
         input frame with their widths; and the seconds spent on collision tests.
@@ -496,12 +511,12 @@ class Detector:
             if in_input is None:  # one k-d tree per test, over the points within reach of the ranked candidates
                 in_input = ranked.transformed(*to_input)
                 region = (in_input.position.min(0), in_input.position.max(0))
-                reach = body_reach(self.gripper, opening)
+                reach = body_reach(self.gripper, opening, margin)
                 body = None if cloud is None else CloudIndex(cloud, region, reach)
                 between = None if outside is None else CloudIndex(outside, region, reach)
             hits = np.zeros(len(todo), dtype=bool)
             if body is not None:
-                hits |= body.collides(in_input[todo], self.gripper, opening=opening)
+                hits |= body.collides(in_input[todo], self.gripper, opening=opening, margin=margin)
             if between is not None:
                 hits |= between.held(in_input[todo], self.gripper, opening=opening)
             collision_s += time.perf_counter() - t0

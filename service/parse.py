@@ -439,6 +439,7 @@ def detector_kwargs(opts: DetectOptions, max_collision_tests: int) -> dict:
         "workspace": (opts.workspace_min, opts.workspace_max),
         "max_opening": opts.max_opening,
         "collision_check": opts.collision_check,
+        "collision_margin": opts.collision_margin,
         "clear_outside_workspace": opts.clear_outside_workspace,
         "max_collision_tests": max_collision_tests,
     }

@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal
 from annotated_types import Len
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from model.detector import MAX_ABS_COORDINATE, MIN_UP_NORM
+from model.detector import MAX_ABS_COORDINATE, MAX_COLLISION_MARGIN, MIN_UP_NORM
 
 from .scene import TABLE_DISTANCE, TABLE_MAX_TILT_DEG
 
@@ -72,6 +72,14 @@ class DetectOptions(BaseModel):
         "contains any posted point, including points outside the workspace. Its cost is bounded: "
         "points × top_k may not exceed GDN_MAX_COLLISION_TESTS (default 10,000,000) per request, "
         "shared equally by the clouds of a batch.",
+    )
+    collision_margin: float = Field(
+        0.0,
+        ge=0,
+        le=MAX_COLLISION_MARGIN,
+        allow_inf_nan=False,
+        description="With collision_check: grow the gripper's fingers and palm by this (metres) in the test, "
+        "for the clearance the robot needs (calibration, depth noise).",
     )
     clear_outside_workspace: bool = Field(
         False,

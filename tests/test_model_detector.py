@@ -107,6 +107,21 @@ def test_collision_check_returns_top_k_free_grasps_where_an_over_fetch_fell_shor
     assert free.timings["collision_s"] > 0
 
 
+def test_collision_margin_keeps_that_clearance(detector):
+    pts = cloud(seed=8)
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-0.1, 0.1, 3000), rng.uniform(-0.1, 0.1, 3000), rng.uniform(0.0, 0.12, 3000)])
+    scene = np.concatenate([pts, wall])
+    box = ([-0.2] * 3, [0.2] * 3)
+    plain = detector.detect(scene, top_k=10, collision_check=True, workspace=box).grasps
+    kept = detector.detect(scene, top_k=10, collision_check=True, collision_margin=0.005, workspace=box).grasps
+    assert gripper_collides(scene, plain, DEFAULT_GRIPPER, margin=0.005).any(), "the margin should matter here"
+    assert len(kept) > 0 and not gripper_collides(scene, kept, DEFAULT_GRIPPER, margin=0.005).any()
+    for bad in (-0.001, 0.06, float("nan")):
+        with pytest.raises(DetectorInputError, match="collision_margin"):
+            detector.detect(scene, top_k=10, collision_check=True, collision_margin=bad)
+
+
 def test_collision_check_cost_is_bounded(detector):
     pts = cloud(seed=9, n=500)
     with pytest.raises(DetectorInputError, match="point tests") as refused:

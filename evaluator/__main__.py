@@ -117,10 +117,12 @@ def _clutter(p):
 def _clear_environment(p):
     p.add_argument(
         "--clear-environment",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=True,
         help="crop a clutter scene to the tray's inside and ask the service to drop grasps whose open fingers "
         "hold a point outside the crop (clear_outside_workspace): the table, the tray's walls, which the "
-        "fingers would close on. Not the paper's protocol, nor the headline figures'",
+        "fingers would close on, as a robot that knows its bin would; --no-clear-environment keeps the walls "
+        "in the network's view and lets grasps straddle them (the protocol before 2026-12-17)",
     )
 
 

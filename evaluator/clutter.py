@@ -27,7 +27,7 @@ from model.metrics import Rate
 from model.seeding import derive_seed as trial_seed
 
 from . import object_sets
-from .grasping import FAILURE_DETAILS, attempt, clear_environment_param, picture_title, save_picture, worker_context
+from .grasping import FAILURE_DETAILS, attempt, picture_title, protocol_params, save_picture, worker_context
 from .results import closed_on_counts, first_line, touched_counts, unseen_contacts, verdict
 from .world import physics, scene
 from .world.sim_gripper import SimGripper
@@ -92,7 +92,7 @@ def params(args) -> dict:
         "objects": [s.to_dict() for s in specs],
         "top_k": args.top_k,
         "scene_objects": args.scene_objects,
-        **clear_environment_param(args),
+        **protocol_params(args),
     }
 
 

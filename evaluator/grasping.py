@@ -41,6 +41,8 @@ TABLE_MARGIN = 0.10  # m: table points kept around the objects' footprint (where
 TABLE_POINTS = 3000  # at most this many table points posted (~4 mm apart over the footprint)
 MAX_APPROACH_UP = 0.0  # approach · z above this means the hand comes from below the table
 COLLISION_MARGIN = LabelParams().collision_margin  # the margin the ground-truth labels keep, 2 mm
+# How an attempt asks for grasps (protocol_params): 2 since the service's collision check keeps COLLISION_MARGIN
+PROTOCOL = 2
 # m: --clear-environment's crop stays this far inside the tray's walls, so their inner faces, seen with
 # depth noise, fall outside it
 TRAY_CROP_MARGIN = 0.003
@@ -160,29 +162,28 @@ class Attempt:
         return {k: copy.deepcopy(v) for k in kept if (v := getattr(self, k)) is not None}
 
 
-def clear_environment_param(args) -> dict:
-    """The run parameter of --clear-environment, present only when set: folders run without it resume as before."""
-    return {"clear_environment": True} if args.clear_environment else {}
+def protocol_params(args) -> dict:
+    """The run parameters of how an attempt asks for and filters grasps, so a folder never mixes two ways:
+    PROTOCOL (2: the service's collision check keeps the 2 mm margin; folders without it were run before) and
+    --clear-environment."""
+    return {"protocol": PROTOCOL, "clear_environment": bool(args.clear_environment)}
 
 
 def detect_options(sc, clear_environment: bool) -> dict:
-    """The service's options for an attempt in scene `sc`: the collision check, and a crop above the table
-    top, so the network sees the objects (and a tray's walls) only. With clear_environment, a tray's scene is
-    cropped to the tray's inside and the service drops grasps whose open fingers hold a point outside the
-    crop: the table, the walls."""
+    """The service's options for an attempt in scene `sc`: the collision check with the labels' 2 mm margin
+    (the margin of the client's own approach test, so the service's top_k are grasps that test can pass), and
+    a crop above the table top, so the network sees the objects (and a tray's walls) only. With
+    clear_environment, a tray's scene is cropped to the tray's inside and the service drops grasps whose open
+    fingers hold a point outside the crop: the table, the walls."""
     lo, hi = camera.WORKSPACE
     box_min, box_max = [lo[0], lo[1], camera.TABLE_CLEARANCE], hi.tolist()
+    options = {"collision_check": True, "collision_margin": COLLISION_MARGIN}
     if not clear_environment:
-        return {"collision_check": True, "workspace_min": box_min, "workspace_max": box_max}
+        return options | {"workspace_min": box_min, "workspace_max": box_max}
     if sc.tray is not None:
         half = scene.TRAY_INNER_HALF - TRAY_CROP_MARGIN
         box_min[:2], box_max[:2] = [-half, -half], [half, half]
-    return {
-        "collision_check": True,
-        "clear_outside_workspace": True,
-        "workspace_min": box_min,
-        "workspace_max": box_max,
-    }
+    return options | {"clear_outside_workspace": True, "workspace_min": box_min, "workspace_max": box_max}
 
 
 def feasible_grasps(cloud: np.ndarray, grasps: Grasps, backoff: float) -> np.ndarray:

@@ -18,7 +18,7 @@ from model.metrics import Rate
 from model.seeding import derive_seed as trial_seed
 
 from . import object_sets
-from .grasping import attempt, clear_environment_param, picture_title, save_picture, snapshot, worker_context
+from .grasping import attempt, picture_title, protocol_params, save_picture, snapshot, worker_context
 from .results import SCENE, closed_on_counts, error_record, first_line, touched_counts, unseen_contacts, verdict
 from .view import save_view
 from .world import camera, scene
@@ -29,7 +29,7 @@ TASK = "single"
 
 def params(args) -> dict:
     specs = object_sets.resolve(args.objects, args.scale, args.max_objects)
-    return {"objects": [s.to_dict() for s in specs], "top_k": args.top_k, **clear_environment_param(args)}
+    return {"objects": [s.to_dict() for s in specs], "top_k": args.top_k, **protocol_params(args)}
 
 
 def specs(args) -> list[dict]:

@@ -165,7 +165,7 @@ def test_the_hand_must_clear_the_tray_walls(tray):
 def test_clear_environment_crops_a_tray_scene_to_its_inside_and_asks_the_service_to_clear_the_rest():
     import argparse
 
-    from evaluator.grasping import clear_environment_param, detect_options, render_scene_cloud
+    from evaluator.grasping import COLLISION_MARGIN, PROTOCOL, detect_options, protocol_params, render_scene_cloud
 
     sc = scene.empty_scene(seed=0, tray=True)
     try:
@@ -177,25 +177,32 @@ def test_clear_environment_crops_a_tray_scene_to_its_inside_and_asks_the_service
         walls = environment[environment[:, 2] > 0.005]
         assert len(objects) > 100 and len(walls) > 100
         opts = detect_options(sc, clear_environment=True)
-        assert opts["clear_outside_workspace"] and opts["collision_check"]
+        assert (
+            opts["clear_outside_workspace"] and opts["collision_check"] and opts["collision_margin"] == COLLISION_MARGIN
+        )
 
         def inside(pts, o):
             return np.all((pts >= np.float32(o["workspace_min"])) & (pts <= np.float32(o["workspace_max"])), axis=1)
 
         assert inside(objects, opts).all() and not inside(environment, opts).any()
-        # The protocol's crop keeps the walls in the network's view and asks for no closing-region test.
-        protocol = detect_options(sc, clear_environment=False)
-        assert "clear_outside_workspace" not in protocol and inside(walls, protocol).all()
+        # Without it the crop keeps the walls in the network's view, and asks for no closing-region test.
+        walls_seen = detect_options(sc, clear_environment=False)
+        assert "clear_outside_workspace" not in walls_seen and inside(walls, walls_seen).all()
     finally:
         sc.close()
-    # Without a tray only the table lies outside, as in the protocol's crop.
+    # Without a tray only the table lies outside, with either choice.
     sc = scene.empty_scene(seed=0)
     try:
         opts = detect_options(sc, clear_environment=True)
-        protocol = detect_options(sc, clear_environment=False)
-        assert (opts["workspace_min"], opts["workspace_max"]) == (protocol["workspace_min"], protocol["workspace_max"])
+        walls_seen = detect_options(sc, clear_environment=False)
+        assert (opts["workspace_min"], opts["workspace_max"]) == (
+            walls_seen["workspace_min"],
+            walls_seen["workspace_max"],
+        )
     finally:
         sc.close()
-    # The run parameter exists only when asked for: folders run without it resume unchanged.
-    assert clear_environment_param(argparse.Namespace(clear_environment=False)) == {}
-    assert clear_environment_param(argparse.Namespace(clear_environment=True)) == {"clear_environment": True}
+    # The run records both, so a folder run another way is not resumed.
+    assert protocol_params(argparse.Namespace(clear_environment=False)) == {
+        "protocol": PROTOCOL,
+        "clear_environment": False,
+    }

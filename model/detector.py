@@ -34,7 +34,7 @@ from .c2f import decode_volume
 from .checkpoint import WEIGHTS, load_checkpoint
 from .data import resample_indices
 from .geometry import SAME_GRASP_ANGLE_DEG, SAME_GRASP_DISTANCE, Grasps
-from .gripper import CloudIndex, GripperSpec, body_reach, closing_region_mask, required_opening
+from .gripper import CloudIndex, GripperSpec, body_reach, held_counts, required_opening
 from .network import GDN
 from .nms import GreedyNMS, best_first, nms_indices
 
@@ -423,8 +423,8 @@ class Detector:
     def _backed_off(self, cand: Grasps, net_points: np.ndarray, to_input, cloud, outside, top_k, *options, margin=0.0):
         """When no candidate's open hand is clear of the cloud: (grasps, seconds, the distance they were moved).
         The MAX_SEARCH best candidates, moved back along their approach by each of BACKOFF_STEPS in turn, through
-        the same selection (the steps share one more collision budget), keeping those that still hold
-        MIN_HELD_POINTS of the network's points between the fingers; the first step that gives any. A flat
+        the same selection (the steps share one more collision budget) with those that no longer hold
+        MIN_HELD_POINTS of the network's points between the fingers dropped first; the first step that gives any. A flat
         object on the table is the case: the network centres the hand on it, and the fingertips would dip into
         the table."""
         max_opening, budget, *nms = options
@@ -433,9 +433,18 @@ class Detector:
         seconds = 0.0
         for back in BACKOFF_STEPS:
             moved = Grasps(ranked.position - back * ranked.approach, ranked.rotation, ranked.width, ranked.score)
-            holding = moved[np.flatnonzero(closing_region_mask(net_points, moved).sum(1) >= MIN_HELD_POINTS)]
             kept, t = self._select(
-                holding, net_points, to_input, cloud, outside, top_k, max_opening, share, *nms, margin=margin
+                moved,
+                net_points,
+                to_input,
+                cloud,
+                outside,
+                top_k,
+                max_opening,
+                share,
+                *nms,
+                margin=margin,
+                min_held=MIN_HELD_POINTS,
             )
             seconds += t
             if len(kept):
@@ -455,11 +464,13 @@ class Detector:
         nms_distance,
         nms_angle_deg,
         margin: float = 0.0,
+        min_held: int = 0,
     ) -> tuple[Grasps, float]:
         """The first top_k candidates, best first, that pass the filters and survive NMS, in the
         input frame with their widths; and the seconds spent on collision tests.
 
-        Order: max_opening drops candidates before NMS (a grasp too wide for the hand suppresses
+        Order: max_opening, and min_held (at least that many of `net_points` between the open fingers),
+        drop candidates before NMS (a grasp too wide for the hand, or holding nothing, suppresses
         nothing); NMS; then the tests on the survivors: collision (`cloud` is the whole posted
         cloud, or None for no test) and closing region (`outside`: the points outside the
         workspace, or None for no test). Greedy NMS fed in score order keeps exactly what full NMS
@@ -476,7 +487,7 @@ class Detector:
             log.warning("dropped %d non-finite grasp candidates from the network", int((~finite).sum()))
             cand = cand[np.flatnonzero(finite)]
         tests = [c for c in (cloud, outside) if c is not None]
-        if max_opening is None and not tests:
+        if max_opening is None and not tests and not min_held:
             kept = cand[nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)]
             kept.width = required_opening(net_points, kept, self.gripper, WIDTH_MARGIN)
             return kept.transformed(*to_input), 0.0
@@ -496,6 +507,8 @@ class Detector:
             if max_opening is not None:
                 width[block] = required_opening(net_points, ranked[block], self.gripper, WIDTH_MARGIN)
                 block = block[width[block] <= max_opening]
+            if min_held:  # the network's points between the open fingers, a block at a time as the search needs
+                block = block[held_counts(net_points, ranked[block], self.gripper) >= min_held]
             if not tests:  # every survivor is kept: the search ends with the top_k-th
                 survivors = block[nms.keep(ranked.position[block], ranked.rotation[block], top_k - len(kept))]
                 kept.extend(survivors.tolist())

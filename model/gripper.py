@@ -258,19 +258,14 @@ def gripper_collides(
     return CloudIndex(points, (where.min(0), where.max(0)), reach).collides(grasps, gripper, opening, margin)
 
 
-def required_opening(
-    points: np.ndarray, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, margin: float = 0.0
-) -> np.ndarray:
-    """(M,) opening each grasp needs: twice the widest |y| of the points in its closing region
-    (at full opening) plus `margin` per side, capped at the maximum; the maximum when empty.
+def _closing_regions(points: np.ndarray, grasps: Grasps, gripper: GripperSpec):
+    """Yields (slice of grasps, their grasp-frame coordinates of the nearby points (3, m, n), which of those lie in
+    the closing region at full opening (m, n)) for the grasps a chunk at a time.
 
     The coordinates are grasp_frame_coordinates' (same rounding), taken one grasp at a time: a
     (3, 3) × (3, N) product stays on one BLAS thread, where the stacked product of many grasps
     spreads over threads that a busy machine makes wait (tens of ms instead of one)."""
     lower, upper = gripper.closing_box()
-    out = np.full(len(grasps), gripper.max_opening)
-    if len(grasps) == 0 or len(points) == 0:
-        return out
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     # Only the points within reach of some grasp can lie in a closing region.
     lo, hi = (
@@ -288,6 +283,28 @@ def required_opening(
         for m in range(s.start, s.stop):
             coords[:, m - s.start] = axes[:, m, :] @ near
         coords -= offset[:, s, None]
-        half = np.where(_in_box(coords, lower, upper), np.abs(coords[1]), -np.inf).max(axis=1, initial=-np.inf)
+        yield s, coords, _in_box(coords, lower, upper)
+
+
+def held_counts(points: np.ndarray, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER) -> np.ndarray:
+    """(M,) int: the points in each grasp's closing region at full opening, as closing_region_mask(...).sum(1)."""
+    out = np.zeros(len(grasps), dtype=np.int64)
+    if len(grasps) == 0 or len(points) == 0:
+        return out
+    for s, _, inside in _closing_regions(points, grasps, gripper):
+        out[s] = inside.sum(axis=1)
+    return out
+
+
+def required_opening(
+    points: np.ndarray, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, margin: float = 0.0
+) -> np.ndarray:
+    """(M,) opening each grasp needs: twice the widest |y| of the points in its closing region
+    (at full opening) plus `margin` per side, capped at the maximum; the maximum when empty."""
+    out = np.full(len(grasps), gripper.max_opening)
+    if len(grasps) == 0 or len(points) == 0:
+        return out
+    for s, coords, inside in _closing_regions(points, grasps, gripper):
+        half = np.where(inside, np.abs(coords[1]), -np.inf).max(axis=1, initial=-np.inf)
         out[s] = np.where(np.isfinite(half), np.minimum(2 * (half + margin), gripper.max_opening), gripper.max_opening)
     return out

@@ -5,7 +5,7 @@ from scipy.spatial.transform import Rotation
 
 from model.geometry import Grasps, euler_to_matrix
 from model.gripper import DEFAULT_GRIPPER as G
-from model.gripper import CloudIndex, body_reach, closing_region_mask, gripper_collides
+from model.gripper import CloudIndex, body_reach, closing_region_mask, gripper_collides, held_counts
 
 
 def box_cloud(center, size, n=400, seed=0):
@@ -92,6 +92,15 @@ def test_held_is_the_closing_region_mask():
         ref = closing_region_mask(cloud, g, G, opening).any(1)
         assert 0.05 < ref.mean() < 0.95  # both answers occur
         np.testing.assert_array_equal(index.held(g, G, opening), ref)
+
+
+def test_held_counts_are_the_closing_region_masks_sums():
+    cloud = box_scene(3000, seed=14).astype(np.float64)
+    g = grasps_near(cloud, 150, 15)
+    counts = held_counts(cloud, g, G)
+    np.testing.assert_array_equal(counts, closing_region_mask(cloud, g, G).sum(1))
+    assert counts.min() == 0 < counts.max()
+    assert held_counts(cloud, Grasps.empty()).shape == (0,)
 
 
 def test_collides_edge_cases():

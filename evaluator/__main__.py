@@ -119,10 +119,10 @@ def _clear_environment(p):
         "--clear-environment",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="crop a clutter scene to the tray's inside and ask the service to drop grasps whose open fingers "
-        "hold a point outside the crop (clear_outside_workspace): the table, the tray's walls, which the "
-        "fingers would close on, as a robot that knows its bin would; --no-clear-environment keeps the walls "
-        "in the network's view and lets grasps straddle them (the protocol before 2026-12-17)",
+        help="give the service a graspable box, the tray's inside above the table top, so that it drops grasps "
+        "whose open fingers hold a point of the table or the tray's walls, which the fingers would close on, "
+        "as a robot that knows its bin would ask; --no-clear-environment leaves that to chance (the protocol "
+        "before 2026-12-17)",
     )
 
 

@@ -12,8 +12,8 @@ then select, as VGN does):
 4. the network, NETWORK_CHUNK clouds per pass, and C2F decoding of every (point, cell);
 5. selection (`_select`): candidates best first; with max_opening those needing a wider opening
    are dropped; greedy NMS; with collision_check those whose open gripper contains a point of
-   the whole posted cloud (also outside the workspace) are dropped, and with
-   clear_outside_workspace those whose open fingers hold a point outside it; when no candidate
+   the whole posted cloud (also outside the workspace) are dropped, and with a `graspable` box
+   those whose open fingers hold a posted point outside it; when no candidate
    passes the collision check, the candidates moved back along their approach by 1, 2, then 3 cm
    are tried (`_backed_off`, Detection.backed_off); the first top_k survivors,
    with their widths. Everything but the network's output is undone on the grasps, which come
@@ -244,7 +244,7 @@ class Detector:
         max_opening: float | None = None,
         collision_check: bool = False,
         collision_margin: float = 0.0,
-        clear_outside_workspace: bool = False,
+        graspable=None,
         max_collision_tests: int | None = None,
         nms_distance: float = SAME_GRASP_DISTANCE,
         nms_angle_deg: float = SAME_GRASP_ANGLE_DEG,
@@ -254,6 +254,12 @@ class Detector:
         if isinstance(clouds, np.ndarray) and clouds.ndim == 2:
             raise ValueError("detect_batch takes a list of (N, 3) clouds; use detect for one cloud")
         self._check_options(top_k, workspace, max_opening, nms_distance, nms_angle_deg)
+        if graspable is not None:
+            lo, hi = (np.asarray(c, dtype=np.float64) for c in graspable)
+            if lo.shape != (3,) or hi.shape != (3,) or (lo > hi).any():
+                raise DetectorInputError(
+                    f"graspable_min {lo.tolist()} exceeds graspable_max {hi.tolist()}", "graspable_min"
+                )
         if not (np.isfinite(collision_margin) and 0 <= collision_margin <= MAX_COLLISION_MARGIN):
             raise DetectorInputError(
                 f"collision_margin must lie in [0, {MAX_COLLISION_MARGIN}] m, got {collision_margin!r}",
@@ -262,17 +268,17 @@ class Detector:
         rotation_to_z(up)
         for i, cloud in enumerate(clouds):
             pts = self._check(cloud, i)
-            # Points each grasp is tested against: the whole cloud for collisions, those outside the box for
-            # the closing region.
+            # Points each grasp is tested against: the whole cloud for collisions, those outside the graspable
+            # box for the closing region.
             n = len(pts) if collision_check else 0
-            if clear_outside_workspace and workspace is not None:
-                n += len(pts) - int(in_box(pts, workspace).sum())
+            if graspable is not None:
+                n += len(pts) - int(in_box(pts, graspable).sum())
             if max_collision_tests is not None and n * int(top_k) > max_collision_tests:
                 what = " and ".join(
                     name
                     for name, on in (
                         ("collision_check", collision_check),
-                        ("clear_outside_workspace", clear_outside_workspace),
+                        ("graspable", graspable is not None),
                     )
                     if on
                 )
@@ -295,7 +301,7 @@ class Detector:
         max_opening: float | None = None,
         collision_check: bool = False,
         collision_margin: float = 0.0,
-        clear_outside_workspace: bool = False,
+        graspable=None,
         max_collision_tests: int | None = None,
         nms_distance: float = SAME_GRASP_DISTANCE,
         nms_angle_deg: float = SAME_GRASP_ANGLE_DEG,
@@ -308,9 +314,9 @@ class Detector:
         collision_check: drop grasps whose gripper, opened to max_opening (default: the
             gripper's), contains any point of the cloud, the points outside the workspace included.
         collision_margin: grow the gripper's boxes by this (m) in that test: the clearance the caller wants.
-        clear_outside_workspace: drop grasps whose closing region (at that opening) holds a point
-            outside the workspace box: what the caller's crop marks as not for grasping (a bin's
-            walls, the table), so the fingers never close on it. Without a workspace, nothing is outside.
+        graspable: None or (lower corner, upper corner) of a box: drop grasps whose closing region (at
+            that opening) holds a posted point outside it, what the caller marks as not for grasping (a
+            bin's walls, the table), so the fingers never close on it. Independent of the crop.
         max_collision_tests: a bound on the point-in-gripper tests per cloud (points × grasps
             checked, by either test); a cloud whose top_k grasps alone would exceed it is refused,
             and the search for free grasps stops when it is spent.
@@ -326,7 +332,7 @@ class Detector:
             max_opening=max_opening,
             collision_check=collision_check,
             collision_margin=collision_margin,
-            clear_outside_workspace=clear_outside_workspace,
+            graspable=graspable,
             max_collision_tests=max_collision_tests,
             nms_distance=nms_distance,
             nms_angle_deg=nms_angle_deg,
@@ -334,17 +340,15 @@ class Detector:
         top_k = int(top_k)
         rot = rotation_to_z(up)
         checked = [np.asarray(cloud) for cloud in clouds]
-        tested = collision_check or clear_outside_workspace
+        tested = collision_check or graspable is not None
         collision_budget = max_collision_tests if tested else None
         t0 = time.perf_counter()
-        outside = [None] * len(checked)
-        if workspace is None:
-            cropped = checked
-        else:
-            inside = [in_box(pts, workspace) for pts in checked]
-            cropped = [pts[keep] for pts, keep in zip(checked, inside)]
-            if clear_outside_workspace:
-                outside = [pts[~keep] if not keep.all() else None for pts, keep in zip(checked, inside)]
+        cropped = checked if workspace is None else [pts[in_box(pts, workspace)] for pts in checked]
+        outside = [None] * len(checked)  # points the fingers may not close on, where the caller said so
+        if graspable is not None:
+            for i, pts in enumerate(checked):
+                keep = in_box(pts, graspable)
+                outside[i] = None if keep.all() else pts[~keep]
         runnable = [i for i, pts in enumerate(cropped) if len(pts) >= self.min_points]
         n_in = self.model.config.num_points
         prepared, centres = {}, {}
@@ -473,7 +477,7 @@ class Detector:
         drop candidates before NMS (a grasp too wide for the hand, or holding nothing, suppresses
         nothing); NMS; then the tests on the survivors: collision (`cloud` is the whole posted
         cloud, or None for no test) and closing region (`outside`: the points outside the
-        workspace, or None for no test). Greedy NMS fed in score order keeps exactly what full NMS
+        graspable box, or None for no test). Greedy NMS fed in score order keeps exactly what full NMS
         keeps, so the candidates go through the filters a block at a time, and the search stops
         as soon as top_k pass: no over-fetch factor, no fewer than top_k when that many pass among
         the MAX_SEARCH best, and no work on the candidates after the last one needed.

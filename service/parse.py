@@ -440,7 +440,7 @@ def detector_kwargs(opts: DetectOptions, max_collision_tests: int) -> dict:
         "max_opening": opts.max_opening,
         "collision_check": opts.collision_check,
         "collision_margin": opts.collision_margin,
-        "clear_outside_workspace": opts.clear_outside_workspace,
+        "graspable": opts.graspable,
         "max_collision_tests": max_collision_tests,
     }
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 from annotated_types import Len
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from model.detector import MAX_ABS_COORDINATE, MAX_COLLISION_MARGIN, MIN_UP_NORM
 
@@ -81,14 +81,17 @@ class DetectOptions(BaseModel):
         description="With collision_check: grow the gripper's fingers and palm by this (metres) in the test, "
         "for the clearance the robot needs (calibration, depth noise).",
     )
-    clear_outside_workspace: bool = Field(
-        False,
-        description="Drop grasps whose closing region (the space between the fingers, opened to max_opening) "
-        "holds a posted point outside the workspace box: what the crop marks as not for grasping, such as a "
-        "bin's walls or the table, so the fingers never close on it. With the default box nothing lies "
-        "outside; points removed by remove_table are gone and not counted. Shares collision_check's budget: "
-        "the points tested (all posted points for collision_check, those outside the box for this) × top_k.",
+    graspable_min: Vector3 | None = Field(
+        None,
+        description="Lower corner (x, y, z) of a box holding what may be grasped, in the frame of the points: "
+        "grasps whose closing region (the space between the fingers, opened to max_opening) holds a posted point "
+        "outside it are dropped, so the fingers never close on what the caller marks as not for grasping, such "
+        "as a bin's walls or the table. Independent of the workspace crop (the network may still see the walls). "
+        "Given with graspable_max or not at all; must not exceed it in any coordinate. Shares collision_check's "
+        "budget: the points tested (all posted points for collision_check, those outside this box for it) × "
+        "top_k. Points removed by remove_table are gone and not counted.",
     )
+    graspable_max: Vector3 | None = Field(None, description="Upper corner of the graspable box; see graspable_min.")
     max_opening: float | None = Field(
         None,
         gt=0,
@@ -119,6 +122,16 @@ class DetectOptions(BaseModel):
         "points, as Open3D's voxel_down_sample; after remove_table. Default: no downsampling. A cloud left "
         "with fewer than min_points points is refused (422).",
     )
+
+    @model_validator(mode="after")
+    def _graspable_box_whole(self):
+        if (self.graspable_min is None) != (self.graspable_max is None):
+            raise ValueError("graspable_min and graspable_max are given together or not at all")
+        return self
+
+    @property
+    def graspable(self):
+        return None if self.graspable_min is None else (self.graspable_min, self.graspable_max)
 
 
 class QueryOptions(DetectOptions):

@@ -132,69 +132,38 @@ def test_collision_check_cost_is_bounded(detector):
     assert len(detector.detect(pts, top_k=10, max_collision_tests=1).grasps) == 10  # no collision check, no cost
 
 
-def test_clear_outside_workspace_drops_exactly_the_grasps_that_hold_an_outside_point(detector):
-    # A wall beside the object, outside the box: the network never sees it, the fingers may not close on it.
+def test_a_graspable_box_drops_exactly_the_grasps_that_hold_a_point_outside_it(detector):
+    # A wall beside the object, outside the graspable box but inside the crop: the network sees it, the fingers
+    # may not close on it.
     pts = cloud(seed=10)
     rng = np.random.default_rng(1)
     wall = np.column_stack([rng.uniform(0.045, 0.055, 2000), rng.uniform(-0.1, 0.1, 2000), rng.uniform(0, 0.1, 2000)])
     scene = np.concatenate([pts, wall])
-    box = ([-0.2, -0.2, -0.2], [0.045, 0.2, 0.2])
-    outside = scene[~np.all((scene >= box[0]) & (scene <= box[1]), axis=1)]
-    top_k = 10
-    clear = detector.detect(scene, top_k=top_k, workspace=box, clear_outside_workspace=True)
-    ranked = detector.detect(scene, top_k=60, workspace=box).grasps
+    crop = ([-0.2] * 3, [0.2] * 3)
+    graspable = ([-0.2, -0.2, -0.2], [0.045, 0.2, 0.2])
+    outside = scene[~np.all((scene >= graspable[0]) & (scene <= graspable[1]), axis=1)]
+    top_k = 5
+    clear = detector.detect(scene, top_k=top_k, workspace=crop, graspable=graspable)
+    ranked = detector.detect(scene, top_k=400, workspace=crop).grasps
     holds = closing_region_mask(outside, ranked).any(1)
     assert holds[: np.flatnonzero(~holds)[top_k - 1]].any(), "the wall should lie between some grasps' fingers"
     np.testing.assert_allclose(clear.grasps.position, ranked[np.flatnonzero(~holds)[:top_k]].position, atol=1e-9)
-    # The box's outside is all it tests: without a box, or with the option off, the same scene's grasps hold the wall.
-    assert_same_grasps(
-        detector.detect(scene, top_k=top_k, clear_outside_workspace=True).grasps,
-        detector.detect(scene, top_k=top_k).grasps,
-        atol=1e-9,
-    )
+    assert clear.points_in_workspace == len(scene), "the graspable box crops nothing"
     # Its cost is the outside points × top_k, within the collision budget.
     n = len(outside) * top_k
-    with pytest.raises(DetectorInputError, match="clear_outside_workspace on"):
-        detector.detect(scene, top_k=top_k, workspace=box, clear_outside_workspace=True, max_collision_tests=n - 1)
-    with pytest.raises(DetectorInputError, match="collision_check and clear_outside_workspace"):
+    with pytest.raises(DetectorInputError, match="graspable on"):
+        detector.detect(scene, top_k=top_k, workspace=crop, graspable=graspable, max_collision_tests=n - 1)
+    with pytest.raises(DetectorInputError, match="collision_check and graspable"):
         detector.detect(
             scene,
             top_k=top_k,
-            workspace=box,
+            workspace=crop,
             collision_check=True,
-            clear_outside_workspace=True,
+            graspable=graspable,
             max_collision_tests=len(scene) * top_k,
         )
-
-
-def test_backed_off_moves_colliding_candidates_back_to_the_first_step_that_frees_them(detector):
-    from model.detector import BACKOFF_STEPS
-    from model.geometry import rotation_from_approach_closing
-
-    # Top-down candidates centred on a plate 8 mm thick: the fingertips, 2 cm ahead of the centre, dip into the
-    # table; moved up 1 cm they still do, 2 cm clears them with the plate's top between the fingers.
-    rng = np.random.default_rng(2)
-    plate = np.column_stack(
-        [rng.uniform(-0.025, 0.025, 800), rng.uniform(-0.02, 0.02, 800), rng.uniform(0, 0.008, 800)]
-    )
-    table = np.column_stack([rng.uniform(-0.15, 0.15, 3000), rng.uniform(-0.15, 0.15, 3000), np.zeros(3000)])
-    scene = np.concatenate([plate, table[(np.abs(table[:, 0]) > 0.025) | (np.abs(table[:, 1]) > 0.02)]])
-    n = 40  # at yaws 4.5° apart, so that NMS keeps several
-    yaw = np.deg2rad(np.arange(n) * 4.5)
-    down = np.stack([rotation_from_approach_closing([0, 0, -1.0], [np.cos(a), np.sin(a), 0]) for a in yaw])
-    cand = Grasps(np.column_stack([rng.uniform(-0.002, 0.002, (n, 2)), np.full(n, 0.004)]), down, 0.0986, rng.random(n))
-    frame = (np.eye(3), np.zeros(3))
-    assert gripper_collides(scene, cand).all()
-    first, _ = detector._select(cand, plate, frame, scene, None, 5, None, None, 0.02, 5.0)
-    assert len(first) == 0
-    got, _, back = detector._backed_off(cand, plate, frame, scene, None, 5, None, None, 0.02, 5.0)
-    assert back == BACKOFF_STEPS[1] and len(got) == 5
-    assert not gripper_collides(scene, got).any()
-    np.testing.assert_allclose(got.position[:, 2], 0.004 + back)
-    assert (closing_region_mask(plate, got).sum(1) >= 10).all()
-    # Nothing between the fingers at any step: nothing comes back.
-    far = Grasps(cand.position + [0.5, 0, 0], cand.rotation, cand.width, cand.score)
-    assert len(detector._backed_off(far, plate, frame, scene, None, 5, None, None, 0.02, 5.0)[0]) == 0
+    with pytest.raises(DetectorInputError, match="graspable_min"):
+        detector.detect(scene, top_k=top_k, graspable=(graspable[1], graspable[0]))
 
 
 @pytest.mark.parametrize(

@@ -162,43 +162,38 @@ def test_the_hand_must_clear_the_tray_walls(tray):
         sc.close()
 
 
-def test_clear_environment_crops_a_tray_scene_to_its_inside_and_asks_the_service_to_clear_the_rest():
+def test_clear_environment_gives_the_service_the_trays_inside_as_the_graspable_box():
     import argparse
 
     from evaluator.grasping import COLLISION_MARGIN, PROTOCOL, detect_options, protocol_params, render_scene_cloud
 
+    def inside(pts, lo, hi):
+        return np.all((pts >= np.float32(lo)) & (pts <= np.float32(hi)), axis=1)
+
     sc = scene.empty_scene(seed=0, tray=True)
     try:
-        # A box 1 cm from a wall: its points stay inside the crop, every wall and table point falls outside.
+        # A box 1 cm from a wall: its points stay in the graspable box, every wall and table point falls outside.
         make_box(sc.client, (0.02, 0.02, 0.02), (scene.TRAY_INNER_HALF - 0.03, 0.0, 0.02))
-        objects, _, environment = render_scene_cloud(
-            sc.client, scene.tray_views(1, seed=3)[0], seed=0, walls=(sc.tray,)
-        )
+        camera_pose = scene.tray_views(1, seed=3)[0]
+        objects, _, environment = render_scene_cloud(sc.client, camera_pose, seed=0, walls=(sc.tray,))
         walls = environment[environment[:, 2] > 0.005]
         assert len(objects) > 100 and len(walls) > 100
         opts = detect_options(sc, clear_environment=True)
-        assert (
-            opts["clear_outside_workspace"] and opts["collision_check"] and opts["collision_margin"] == COLLISION_MARGIN
-        )
-
-        def inside(pts, o):
-            return np.all((pts >= np.float32(o["workspace_min"])) & (pts <= np.float32(o["workspace_max"])), axis=1)
-
-        assert inside(objects, opts).all() and not inside(environment, opts).any()
-        # Without it the crop keeps the walls in the network's view, and asks for no closing-region test.
-        walls_seen = detect_options(sc, clear_environment=False)
-        assert "clear_outside_workspace" not in walls_seen and inside(walls, walls_seen).all()
+        assert opts["collision_check"] and opts["collision_margin"] == COLLISION_MARGIN
+        assert inside(objects, opts["graspable_min"], opts["graspable_max"]).all()
+        assert not inside(environment, opts["graspable_min"], opts["graspable_max"]).any()
+        # The crop is the same either way: the network sees the walls.
+        assert inside(walls, opts["workspace_min"], opts["workspace_max"]).all()
+        without = detect_options(sc, clear_environment=False)
+        assert "graspable_min" not in without
+        assert (without["workspace_min"], without["workspace_max"]) == (opts["workspace_min"], opts["workspace_max"])
     finally:
         sc.close()
-    # Without a tray only the table lies outside, with either choice.
+    # Without a tray the graspable box is the crop: only the table lies outside.
     sc = scene.empty_scene(seed=0)
     try:
         opts = detect_options(sc, clear_environment=True)
-        walls_seen = detect_options(sc, clear_environment=False)
-        assert (opts["workspace_min"], opts["workspace_max"]) == (
-            walls_seen["workspace_min"],
-            walls_seen["workspace_max"],
-        )
+        assert (opts["graspable_min"], opts["graspable_max"]) == (opts["workspace_min"], opts["workspace_max"])
     finally:
         sc.close()
     # The run records both, so a folder run another way is not resumed.

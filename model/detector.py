@@ -91,6 +91,13 @@ class Detection:
     backed_off: float = 0.0  # m the grasps were moved back along their approach (Detector._backed_off); 0: not
 
 
+def check_box(box, name: str) -> None:
+    """A (lower, upper) box of two 3-vectors, lower <= upper; else DetectorInputError naming NAME_min."""
+    lo, hi = (np.asarray(c, dtype=np.float64) for c in box)
+    if lo.shape != (3,) or hi.shape != (3,) or (lo > hi).any():
+        raise DetectorInputError(f"{name}_min {lo.tolist()} exceeds {name}_max {hi.tolist()}", f"{name}_min")
+
+
 def in_box(points: np.ndarray, box) -> np.ndarray:
     """(N,) bool: the point lies in the axis-aligned box (lower, upper corners), faces included."""
     lo, hi = (np.asarray(c, dtype=np.float64) for c in box)
@@ -212,11 +219,7 @@ class Detector:
         if int(top_k) < 1:
             raise DetectorInputError(f"top_k must be >= 1, got {top_k}", "top_k")
         if workspace is not None:
-            lo, hi = (np.asarray(c, dtype=np.float64) for c in workspace)
-            if lo.shape != (3,) or hi.shape != (3,) or (lo > hi).any():
-                raise DetectorInputError(
-                    f"workspace_min {lo.tolist()} exceeds workspace_max {hi.tolist()}", "workspace_min"
-                )
+            check_box(workspace, "workspace")
         if max_opening is not None:
             if not (np.isfinite(max_opening) and max_opening > 0):
                 raise DetectorInputError(
@@ -255,11 +258,7 @@ class Detector:
             raise ValueError("detect_batch takes a list of (N, 3) clouds; use detect for one cloud")
         self._check_options(top_k, workspace, max_opening, nms_distance, nms_angle_deg)
         if graspable is not None:
-            lo, hi = (np.asarray(c, dtype=np.float64) for c in graspable)
-            if lo.shape != (3,) or hi.shape != (3,) or (lo > hi).any():
-                raise DetectorInputError(
-                    f"graspable_min {lo.tolist()} exceeds graspable_max {hi.tolist()}", "graspable_min"
-                )
+            check_box(graspable, "graspable")
         if not (np.isfinite(collision_margin) and 0 <= collision_margin <= MAX_COLLISION_MARGIN):
             raise DetectorInputError(
                 f"collision_margin must lie in [0, {MAX_COLLISION_MARGIN}] m, got {collision_margin!r}",

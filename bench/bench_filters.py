@@ -1,11 +1,11 @@
-"""The grasp filters' cost: what a graspable box and the backed-off fallback add to one /detect.
+"""The grasp filters' cost: what keep-out boxes and the backed-off fallback add to one /detect.
 
     python bench/bench_filters.py [--reps 20]
 
 Detector.detect with the shipped checkpoint (1 torch thread), timed interleaved in one run:
 - bin: a 6x4x10 cm box on a 30 cm table (tests' box_scene, 2048 points) with a bin wall 1 cm from
   it (600 points); top_k 50, collision check with a 2 mm margin and a crop above the table, as the
-  evaluator's clutter attempts ask, without and with a graspable box that leaves the wall out;
+  evaluator's clutter attempts ask, without and with a keep-out box around the wall;
 - flat: a 5 mm plate on the table, whose candidates all dip into the table, so the detector backs
   them off (Detector._backed_off), against the same request on the 10 cm box, which finds free
   grasps at once.
@@ -53,12 +53,12 @@ def main() -> int:
     args = p.parse_args()
     det = Detector.load(None, threads=1)
     checked = {"top_k": 50, "collision_check": True, "collision_margin": 0.002}
-    bin_box = ([-1.0, -1.0, 0.002], [0.035, 1.0, 1.0])  # the wall lies outside
+    wall_box = [([0.039, -0.11, -0.01], [0.046, 0.11, 0.07])]
     cases = {
         "bin": (wall_scene(), checked | {"workspace": BOX}),
-        "bin, + graspable box": (
+        "bin, + keep-out box": (
             wall_scene(),
-            checked | {"workspace": BOX, "graspable": bin_box},
+            checked | {"workspace": BOX, "keep_out": wall_box},
         ),
         "box on the table (free at once)": (box_scene(2048, seed=1), checked | {"workspace": BOX}),
         "flat plate (backed off)": (plate_scene(), checked | {"workspace": BOX}),
@@ -80,7 +80,7 @@ def main() -> int:
         print(f"{name:36s} {statistics.median(t):8.1f} {t[int(0.95 * (len(t) - 1))]:8.1f}  {n:6d}  {back:g}")
     med = {name: statistics.median(times[name]) for name in cases}
     names = list(cases)
-    print(f"graspable box / without: {med[names[1]] / med[names[0]]:.2f}x")
+    print(f"keep-out box / without: {med[names[1]] / med[names[0]]:.2f}x")
     print(f"backed off (flat plate) / free at once (box): {med[names[3]] / med[names[2]]:.2f}x")
     return 0
 

@@ -119,8 +119,8 @@ def _clear_environment(p):
         "--clear-environment",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="give the service a graspable box, the tray's inside above the table top, so that it drops grasps "
-        "whose open fingers hold a point of the table or the tray's walls, which the fingers would close on, "
+        help="give the service keep-out boxes, the table top and the tray's walls, so that it drops grasps "
+        "whose open fingers hold a point of either, which the fingers would close on, "
         "as a robot that knows its bin would ask; --no-clear-environment leaves that to chance (the protocol "
         "before 2026-12-17)",
     )

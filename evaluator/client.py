@@ -13,7 +13,7 @@ the detector.
         client.detect_batch([cloud_a, cloud_b], top_k=5)  # one request, a Detection per cloud
 
 Options are the service's (top_k, up, workspace_min, workspace_max, collision_check,
-graspable_min, graspable_max, max_opening, remove_table, voxel_size, format; see openapi.json).
+keep_out, max_opening, remove_table, voxel_size, format; see openapi.json).
 `api_key` is one of the server's GDN_API_KEYS.
 
 It fails fast with a clear message when the service is unreachable or not ready, retries

@@ -8,8 +8,8 @@ check (collision_check=true: the gripper body, opened to the maximum, against ev
 also tests the hand against the visible table and the other objects. Client side, with the same
 collision test (model.gripper), grasps are dropped whose approach points upwards (the hand would
 come from below the table) or whose straight approach from the pre-grasp pose hits the cloud. With
---clear-environment (the default), the service is also given a graspable box, the tray's inside above
-the table top: no grasp holds a point of the table or the tray's walls between its open fingers.
+--clear-environment (the default), the service is also given keep-out boxes, the table top and the
+tray's walls: no grasp holds a point of either between its open fingers.
 The sim gripper of the world executes the first feasible grasp in the service's ranking.
 Each attempt also takes a picture for the report (`Attempt.picture`); the task keeps the ones
 the report needs (`save_picture`).
@@ -42,9 +42,9 @@ MAX_APPROACH_UP = 0.0  # approach · z above this means the hand comes from belo
 COLLISION_MARGIN = LabelParams().collision_margin  # the margin the ground-truth labels keep, 2 mm
 # How an attempt asks for grasps (protocol_params): 2 since the service's collision check keeps COLLISION_MARGIN
 PROTOCOL = 2
-# m: --clear-environment's graspable box stays this far inside the tray's walls, so their inner faces,
-# seen with depth noise, fall outside it
-TRAY_CROP_MARGIN = 0.003
+# m: --clear-environment's keep-out boxes are a tray's walls grown by this, so every point seen on a wall
+# (depth quantisation puts some 0.7 mm off its face) lies in one
+FIXTURE_MARGIN = 0.0015
 PICTURE_SIZE = (640, 480)  # pixels of a report picture
 # What a failed attempt records of how it failed, beside its reason (`Attempt`); a clutter row carries them too
 FAILURE_DETAILS = ("touched", "contact_unseen_by", "closed_on")
@@ -172,19 +172,22 @@ def detect_options(sc, clear_environment: bool) -> dict:
     """The service's options for an attempt in scene `sc`: the collision check with the labels' 2 mm margin
     (the margin of the client's own approach test, so the service's top_k are grasps that test can pass), and
     a crop above the table top, so the network sees the objects (and a tray's walls). With clear_environment,
-    also a graspable box, the tray's inside above the table top: the service drops grasps whose open fingers
-    hold a point outside it, the table or a wall."""
+    also keep-out boxes, the table top and a tray's walls (grown by FIXTURE_MARGIN): the service drops grasps
+    whose open fingers hold a point in one."""
     lo, hi = camera.WORKSPACE
     box_min, box_max = [lo[0], lo[1], camera.TABLE_CLEARANCE], hi.tolist()
     options = {"collision_check": True, "collision_margin": COLLISION_MARGIN, "workspace_min": box_min}
     options["workspace_max"] = box_max
     if not clear_environment:
         return options
-    grasp_min, grasp_max = list(box_min), list(box_max)
+    # The table: the points the crop leaves below it, over the whole workspace and a hand's reach around it.
+    reach = 0.1
+    boxes = [[lo[0] - reach, lo[1] - reach, -1.0, hi[0] + reach, hi[1] + reach, camera.TABLE_CLEARANCE]]
     if sc.tray is not None:
-        half = scene.TRAY_INNER_HALF - TRAY_CROP_MARGIN
-        grasp_min[:2], grasp_max[:2] = [-half, -half], [half, half]
-    return options | {"graspable_min": grasp_min, "graspable_max": grasp_max}
+        for centre, half in zip(*scene.tray_walls()):
+            c, h = np.asarray(centre), np.asarray(half) + FIXTURE_MARGIN
+            boxes.append([*(c - h).tolist(), *(c + h).tolist()])
+    return options | {"keep_out": [v for box in boxes for v in box]}
 
 
 def feasible_grasps(cloud: np.ndarray, grasps: Grasps, backoff: float) -> np.ndarray:

@@ -12,8 +12,8 @@ then select, as VGN does):
 4. the network, NETWORK_CHUNK clouds per pass, and C2F decoding of every (point, cell);
 5. selection (`_select`): candidates best first; with max_opening those needing a wider opening
    are dropped; greedy NMS; with collision_check those whose open gripper contains a point of
-   the whole posted cloud (also outside the workspace) are dropped, and with a `graspable` box
-   those whose open fingers hold a posted point outside it; when no candidate
+   the whole posted cloud (also outside the workspace) are dropped, and with `keep_out` boxes
+   those whose open fingers hold a posted point inside one; when no candidate
    passes the collision check, the candidates moved back along their approach by 1, 2, then 3 cm
    are tried (`_backed_off`, Detection.backed_off); the first top_k survivors,
    with their widths. Everything but the network's output is undone on the grasps, which come
@@ -53,6 +53,7 @@ NETWORK_CHUNK = 1
 # other, keeping those that still hold this many of the network's points between the fingers (_backed_off).
 BACKOFF_STEPS = (0.01, 0.02, 0.03)
 MAX_COLLISION_MARGIN = 0.05  # m: a clearance beyond this would leave no grasp on most objects
+MAX_KEEP_OUT_BOXES = 64  # a bin's walls and a table need 5; each box costs a pass over the points
 MIN_HELD_POINTS = 10
 # Candidates taken through the filters at a time: NMS's block, and few enough that a search that
 # ends early does little work past the last grasp it needed.
@@ -102,6 +103,14 @@ def in_box(points: np.ndarray, box) -> np.ndarray:
     """(N,) bool: the point lies in the axis-aligned box (lower, upper corners), faces included."""
     lo, hi = (np.asarray(c, dtype=np.float64) for c in box)
     return np.all((points >= lo) & (points <= hi), axis=1)
+
+
+def in_boxes(points: np.ndarray, boxes) -> np.ndarray:
+    """(N,) bool: the point lies in one of the boxes."""
+    out = np.zeros(len(points), dtype=bool)
+    for box in boxes:
+        out |= in_box(points, box)
+    return out
 
 
 def rotation_to_z(up) -> np.ndarray:
@@ -247,7 +256,7 @@ class Detector:
         max_opening: float | None = None,
         collision_check: bool = False,
         collision_margin: float = 0.0,
-        graspable=None,
+        keep_out=(),
         max_collision_tests: int | None = None,
         nms_distance: float = SAME_GRASP_DISTANCE,
         nms_angle_deg: float = SAME_GRASP_ANGLE_DEG,
@@ -257,8 +266,10 @@ class Detector:
         if isinstance(clouds, np.ndarray) and clouds.ndim == 2:
             raise ValueError("detect_batch takes a list of (N, 3) clouds; use detect for one cloud")
         self._check_options(top_k, workspace, max_opening, nms_distance, nms_angle_deg)
-        if graspable is not None:
-            check_box(graspable, "graspable")
+        if len(keep_out) > MAX_KEEP_OUT_BOXES:
+            raise DetectorInputError(f"at most {MAX_KEEP_OUT_BOXES} keep_out boxes, got {len(keep_out)}", "keep_out")
+        for box in keep_out:
+            check_box(box, "keep_out")
         if not (np.isfinite(collision_margin) and 0 <= collision_margin <= MAX_COLLISION_MARGIN):
             raise DetectorInputError(
                 f"collision_margin must lie in [0, {MAX_COLLISION_MARGIN}] m, got {collision_margin!r}",
@@ -267,17 +278,17 @@ class Detector:
         rotation_to_z(up)
         for i, cloud in enumerate(clouds):
             pts = self._check(cloud, i)
-            # Points each grasp is tested against: the whole cloud for collisions, those outside the graspable
-            # box for the closing region.
+            # Points each grasp is tested against: the whole cloud for collisions, those in a keep-out box for
+            # the closing region.
             n = len(pts) if collision_check else 0
-            if graspable is not None:
-                n += len(pts) - int(in_box(pts, graspable).sum())
+            if keep_out:
+                n += int(in_boxes(pts, keep_out).sum())
             if max_collision_tests is not None and n * int(top_k) > max_collision_tests:
                 what = " and ".join(
                     name
                     for name, on in (
                         ("collision_check", collision_check),
-                        ("graspable", graspable is not None),
+                        ("keep_out", bool(keep_out)),
                     )
                     if on
                 )
@@ -300,7 +311,7 @@ class Detector:
         max_opening: float | None = None,
         collision_check: bool = False,
         collision_margin: float = 0.0,
-        graspable=None,
+        keep_out=(),
         max_collision_tests: int | None = None,
         nms_distance: float = SAME_GRASP_DISTANCE,
         nms_angle_deg: float = SAME_GRASP_ANGLE_DEG,
@@ -313,9 +324,9 @@ class Detector:
         collision_check: drop grasps whose gripper, opened to max_opening (default: the
             gripper's), contains any point of the cloud, the points outside the workspace included.
         collision_margin: grow the gripper's boxes by this (m) in that test: the clearance the caller wants.
-        graspable: None or (lower corner, upper corner) of a box: drop grasps whose closing region (at
-            that opening) holds a posted point outside it, what the caller marks as not for grasping (a
-            bin's walls, the table), so the fingers never close on it. Independent of the crop.
+        keep_out: (lower corner, upper corner) boxes of fixtures, such as a bin's walls and the table: drop
+            grasps whose closing region (at that opening) holds a posted point in one, so the fingers never
+            close on a fixture. Independent of the crop (the network may still see them).
         max_collision_tests: a bound on the point-in-gripper tests per cloud (points × grasps
             checked, by either test); a cloud whose top_k grasps alone would exceed it is refused,
             and the search for free grasps stops when it is spent.
@@ -331,7 +342,7 @@ class Detector:
             max_opening=max_opening,
             collision_check=collision_check,
             collision_margin=collision_margin,
-            graspable=graspable,
+            keep_out=keep_out,
             max_collision_tests=max_collision_tests,
             nms_distance=nms_distance,
             nms_angle_deg=nms_angle_deg,
@@ -339,15 +350,15 @@ class Detector:
         top_k = int(top_k)
         rot = rotation_to_z(up)
         checked = [np.asarray(cloud) for cloud in clouds]
-        tested = collision_check or graspable is not None
+        tested = collision_check or bool(keep_out)
         collision_budget = max_collision_tests if tested else None
         t0 = time.perf_counter()
         cropped = checked if workspace is None else [pts[in_box(pts, workspace)] for pts in checked]
-        outside = [None] * len(checked)  # points the fingers may not close on, where the caller said so
-        if graspable is not None:
+        fixtures = [None] * len(checked)  # points the fingers may not close on, where the caller said so
+        if keep_out:
             for i, pts in enumerate(checked):
-                keep = in_box(pts, graspable)
-                outside[i] = None if keep.all() else pts[~keep]
+                inside = in_boxes(pts, keep_out)
+                fixtures[i] = pts[inside] if inside.any() else None
         runnable = [i for i, pts in enumerate(cropped) if len(pts) >= self.min_points]
         n_in = self.model.config.num_points
         prepared, centres = {}, {}
@@ -380,7 +391,7 @@ class Detector:
                     prepared[i],
                     to_input,
                     cloud,
-                    outside[i],
+                    fixtures[i],
                     top_k,
                     max_opening,
                     collision_budget,
@@ -395,7 +406,7 @@ class Detector:
                         prepared[i],
                         to_input,
                         cloud,
-                        outside[i],
+                        fixtures[i],
                         top_k,
                         max_opening,
                         collision_budget,
@@ -423,7 +434,7 @@ class Detector:
             for i in range(len(clouds))
         ]
 
-    def _backed_off(self, cand: Grasps, net_points: np.ndarray, to_input, cloud, outside, top_k, *options, margin=0.0):
+    def _backed_off(self, cand: Grasps, net_points: np.ndarray, to_input, cloud, fixtures, top_k, *options, margin=0.0):
         """When no candidate's open hand is clear of the cloud: (grasps, seconds, the distance they were moved).
         The MAX_SEARCH best candidates, moved back along their approach by each of BACKOFF_STEPS in turn, through
         the same selection (the steps share one more collision budget) with those that no longer hold
@@ -441,7 +452,7 @@ class Detector:
                 net_points,
                 to_input,
                 cloud,
-                outside,
+                fixtures,
                 top_k,
                 max_opening,
                 share,
@@ -460,7 +471,7 @@ class Detector:
         net_points: np.ndarray,
         to_input,
         cloud,
-        outside,
+        fixtures,
         top_k: int,
         max_opening,
         collision_budget,
@@ -475,8 +486,8 @@ class Detector:
         Order: max_opening, and min_held (at least that many of `net_points` between the open fingers),
         drop candidates before NMS (a grasp too wide for the hand, or holding nothing, suppresses
         nothing); NMS; then the tests on the survivors: collision (`cloud` is the whole posted
-        cloud, or None for no test) and closing region (`outside`: the points outside the
-        graspable box, or None for no test). Greedy NMS fed in score order keeps exactly what full NMS
+        cloud, or None for no test) and closing region (`fixtures`: the points in the
+        keep-out boxes, or None for no test). Greedy NMS fed in score order keeps exactly what full NMS
         keeps, so the candidates go through the filters a block at a time, and the search stops
         as soon as top_k pass: no over-fetch factor, no fewer than top_k when that many pass among
         the MAX_SEARCH best, and no work on the candidates after the last one needed.
@@ -489,7 +500,7 @@ class Detector:
             )
             log.warning("dropped %d non-finite grasp candidates from the network", int((~finite).sum()))
             cand = cand[np.flatnonzero(finite)]
-        tests = [c for c in (cloud, outside) if c is not None]
+        tests = [c for c in (cloud, fixtures) if c is not None]
         if max_opening is None and not tests and not min_held:
             kept = cand[nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)]
             kept.width = required_opening(net_points, kept, self.gripper, WIDTH_MARGIN)
@@ -529,7 +540,7 @@ class Detector:
                 region = (in_input.position.min(0), in_input.position.max(0))
                 reach = body_reach(self.gripper, opening, margin)
                 body = None if cloud is None else CloudIndex(cloud, region, reach)
-                between = None if outside is None else CloudIndex(outside, region, reach)
+                between = None if fixtures is None else CloudIndex(fixtures, region, reach)
             hits = np.zeros(len(todo), dtype=bool)
             if body is not None:
                 hits |= body.collides(in_input[todo], self.gripper, opening=opening, margin=margin)

@@ -440,7 +440,7 @@ def detector_kwargs(opts: DetectOptions, max_collision_tests: int) -> dict:
         "max_opening": opts.max_opening,
         "collision_check": opts.collision_check,
         "collision_margin": opts.collision_margin,
-        "graspable": opts.graspable,
+        "keep_out": opts.keep_out_boxes,
         "max_collision_tests": max_collision_tests,
     }
 

@@ -13,9 +13,9 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 from annotated_types import Len
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from model.detector import MAX_ABS_COORDINATE, MAX_COLLISION_MARGIN, MIN_UP_NORM
+from model.detector import MAX_ABS_COORDINATE, MAX_COLLISION_MARGIN, MAX_KEEP_OUT_BOXES, MIN_UP_NORM
 
 from .scene import TABLE_DISTANCE, TABLE_MAX_TILT_DEG
 
@@ -81,17 +81,17 @@ class DetectOptions(BaseModel):
         description="With collision_check: grow the gripper's fingers and palm by this (metres) in the test, "
         "for the clearance the robot needs (calibration, depth noise).",
     )
-    graspable_min: Vector3 | None = Field(
-        None,
-        description="Lower corner (x, y, z) of a box holding what may be grasped, in the frame of the points: "
-        "grasps whose closing region (the space between the fingers, opened to max_opening) holds a posted point "
-        "outside it are dropped, so the fingers never close on what the caller marks as not for grasping, such "
-        "as a bin's walls or the table. Independent of the workspace crop (the network may still see the walls). "
-        "Given with graspable_max or not at all; must not exceed it in any coordinate. Shares collision_check's "
-        "budget: the points tested (all posted points for collision_check, those outside this box for it) × "
-        "top_k. Points removed by remove_table are gone and not counted.",
+    keep_out: list[Coordinate] = Field(
+        [],
+        max_length=6 * MAX_KEEP_OUT_BOXES,
+        description="Boxes of fixtures the fingers may not close on, such as a bin's walls and the table, in the "
+        "frame of the points: 6 numbers per box (x, y, z of its lower corner, then of its upper corner; for the "
+        "binary forms, repeat the query parameter). Grasps whose closing region (the space between the fingers, "
+        f"opened to max_opening) holds a posted point inside a box are dropped. At most {MAX_KEEP_OUT_BOXES} "
+        "boxes. Independent of the workspace crop: the network may still see the fixtures. Shares "
+        "collision_check's budget: the points tested (all posted points for collision_check, those in a box "
+        "for this) × top_k. Points removed by remove_table are gone and not counted.",
     )
-    graspable_max: Vector3 | None = Field(None, description="Upper corner of the graspable box; see graspable_min.")
     max_opening: float | None = Field(
         None,
         gt=0,
@@ -123,15 +123,17 @@ class DetectOptions(BaseModel):
         "with fewer than min_points points is refused (422).",
     )
 
-    @model_validator(mode="after")
-    def _graspable_box_whole(self):
-        if (self.graspable_min is None) != (self.graspable_max is None):
-            raise ValueError("graspable_min and graspable_max are given together or not at all")
-        return self
+    @field_validator("keep_out")
+    @classmethod
+    def _whole_boxes(cls, value):
+        if len(value) % 6:
+            raise ValueError(f"keep_out holds 6 numbers per box (lower corner, upper corner); got {len(value)}")
+        return value
 
     @property
-    def graspable(self):
-        return None if self.graspable_min is None else (self.graspable_min, self.graspable_max)
+    def keep_out_boxes(self) -> list[tuple[list[float], list[float]]]:
+        v = self.keep_out
+        return [(v[k : k + 3], v[k + 3 : k + 6]) for k in range(0, len(v), 6)]
 
 
 class QueryOptions(DetectOptions):

@@ -132,38 +132,38 @@ def test_collision_check_cost_is_bounded(detector):
     assert len(detector.detect(pts, top_k=10, max_collision_tests=1).grasps) == 10  # no collision check, no cost
 
 
-def test_a_graspable_box_drops_exactly_the_grasps_that_hold_a_point_outside_it(detector):
-    # A wall beside the object, outside the graspable box but inside the crop: the network sees it, the fingers
-    # may not close on it.
+def test_keep_out_boxes_drop_exactly_the_grasps_that_hold_a_point_in_one(detector):
+    # A wall beside the object, in a keep-out box but inside the crop: the network sees it, the fingers may not
+    # close on it.
     pts = cloud(seed=10)
     rng = np.random.default_rng(1)
     wall = np.column_stack([rng.uniform(0.045, 0.055, 2000), rng.uniform(-0.1, 0.1, 2000), rng.uniform(0, 0.1, 2000)])
     scene = np.concatenate([pts, wall])
     crop = ([-0.2] * 3, [0.2] * 3)
-    graspable = ([-0.2, -0.2, -0.2], [0.045, 0.2, 0.2])
-    outside = scene[~np.all((scene >= graspable[0]) & (scene <= graspable[1]), axis=1)]
+    keep_out = [([0.044, -0.2, -0.2], [0.056, 0.2, 0.2]), ([5.0] * 3, [6.0] * 3)]  # the wall, and a box far away
+    fixtures = scene[(scene[:, 0] >= 0.044) & (scene[:, 0] <= 0.056)]
     top_k = 5
-    clear = detector.detect(scene, top_k=top_k, workspace=crop, graspable=graspable)
+    clear = detector.detect(scene, top_k=top_k, workspace=crop, keep_out=keep_out)
     ranked = detector.detect(scene, top_k=400, workspace=crop).grasps
-    holds = closing_region_mask(outside, ranked).any(1)
+    holds = closing_region_mask(fixtures, ranked).any(1)
     assert holds[: np.flatnonzero(~holds)[top_k - 1]].any(), "the wall should lie between some grasps' fingers"
     np.testing.assert_allclose(clear.grasps.position, ranked[np.flatnonzero(~holds)[:top_k]].position, atol=1e-9)
-    assert clear.points_in_workspace == len(scene), "the graspable box crops nothing"
-    # Its cost is the outside points × top_k, within the collision budget.
-    n = len(outside) * top_k
-    with pytest.raises(DetectorInputError, match="graspable on"):
-        detector.detect(scene, top_k=top_k, workspace=crop, graspable=graspable, max_collision_tests=n - 1)
-    with pytest.raises(DetectorInputError, match="collision_check and graspable"):
+    assert clear.points_in_workspace == len(scene), "keep-out boxes crop nothing"
+    # Its cost is the points in the boxes × top_k, within the collision budget.
+    n = len(fixtures) * top_k
+    with pytest.raises(DetectorInputError, match="keep_out on"):
+        detector.detect(scene, top_k=top_k, workspace=crop, keep_out=keep_out, max_collision_tests=n - 1)
+    with pytest.raises(DetectorInputError, match="collision_check and keep_out"):
         detector.detect(
             scene,
             top_k=top_k,
             workspace=crop,
             collision_check=True,
-            graspable=graspable,
+            keep_out=keep_out,
             max_collision_tests=len(scene) * top_k,
         )
-    with pytest.raises(DetectorInputError, match="graspable_min"):
-        detector.detect(scene, top_k=top_k, graspable=(graspable[1], graspable[0]))
+    with pytest.raises(DetectorInputError, match="keep_out_min"):
+        detector.detect(scene, top_k=top_k, keep_out=[(keep_out[0][1], keep_out[0][0])])
 
 
 @pytest.mark.parametrize(

@@ -151,23 +151,22 @@ def test_collision_check_drops_exactly_the_colliding_grasps(http):
     assert not gripper_collides(CLOUD, checked, DEFAULT_GRIPPER).any()
 
 
-def test_a_graspable_box_drops_exactly_the_grasps_that_would_close_on_a_bin_wall(http):
-    # A bin's wall 1-1.5 cm from the box's +x face, outside the graspable box: a hand closing along x would hold it.
+def test_a_keep_out_box_drops_exactly_the_grasps_that_would_close_on_a_bin_wall(http):
+    # A bin's wall 1-1.5 cm from the box's +x face, in a keep-out box: a hand closing along x would hold it.
     rng = np.random.default_rng(0)
     wall = np.column_stack([rng.uniform(0.04, 0.045, 600), rng.uniform(-0.1, 0.1, 600), rng.uniform(0.0, 0.06, 600)])
     scene = np.concatenate([CLOUD, wall.astype(np.float32)])
-    lo, hi = [-1.0, -1.0, -1.0], [0.035, 1.0, 1.0]
+    box = [0.039, -0.11, -0.01, 0.046, 0.11, 0.07]
     top_k = 20
-    clear = as_grasps(detect(http, scene, top_k=top_k, graspable_min=lo, graspable_max=hi))
+    clear = as_grasps(detect(http, scene, top_k=top_k, keep_out=box))
     candidates = as_grasps(detect(http, scene, top_k=100))
-    outside = scene[~np.all((scene >= np.float32(lo)) & (scene <= np.float32(hi)), axis=1)]
-    holds = closing_region_mask(outside, candidates, DEFAULT_GRIPPER).any(1)
+    holds = closing_region_mask(wall, candidates, DEFAULT_GRIPPER).any(1)
     assert holds[: np.flatnonzero(~holds)[top_k - 1]].any(), "some candidates should hold wall points"
     assert len(clear) == top_k
     np.testing.assert_allclose(clear.position, candidates[np.flatnonzero(~holds)[:top_k]].position, atol=1e-9)
-    # Half a box is refused, by name.
-    r = http.post("/detect", json={"points": CLOUD.tolist(), "graspable_min": lo})
-    assert r.status_code == 422 and "graspable_max" in r.text
+    # A box is 6 numbers; anything else is refused, by name.
+    r = http.post("/detect", json={"points": CLOUD.tolist(), "keep_out": box[:5]})
+    assert r.status_code == 422 and "keep_out" in r.text
 
 
 def test_a_flat_object_gets_grasps_backed_off_from_the_table_with_a_warning(http):

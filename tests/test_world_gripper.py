@@ -162,38 +162,39 @@ def test_the_hand_must_clear_the_tray_walls(tray):
         sc.close()
 
 
-def test_clear_environment_gives_the_service_the_trays_inside_as_the_graspable_box():
+def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_keep_out_boxes():
     import argparse
 
     from evaluator.grasping import COLLISION_MARGIN, PROTOCOL, detect_options, protocol_params, render_scene_cloud
+    from model.detector import in_boxes
 
-    def inside(pts, lo, hi):
-        return np.all((pts >= np.float32(lo)) & (pts <= np.float32(hi)), axis=1)
+    def boxes(opts):
+        v = opts["keep_out"]
+        return [(v[k : k + 3], v[k + 3 : k + 6]) for k in range(0, len(v), 6)]
 
     sc = scene.empty_scene(seed=0, tray=True)
     try:
-        # A box 1 cm from a wall: its points stay in the graspable box, every wall and table point falls outside.
+        # A box 1 cm from a wall and one taller than the walls 2 mm from another (its top beside the wall's, which
+        # a box "outside the tray's inside" would catch): their points lie in no keep-out box, every wall and table
+        # point in one.
         make_box(sc.client, (0.02, 0.02, 0.02), (scene.TRAY_INNER_HALF - 0.03, 0.0, 0.02))
+        make_box(sc.client, (0.02, 0.02, 0.06), (-scene.TRAY_INNER_HALF + 0.022, 0.0, 0.06))
         camera_pose = scene.tray_views(1, seed=3)[0]
         objects, _, environment = render_scene_cloud(sc.client, camera_pose, seed=0, walls=(sc.tray,))
-        walls = environment[environment[:, 2] > 0.005]
-        assert len(objects) > 100 and len(walls) > 100
+        assert len(objects) > 200 and len(environment) > 200
         opts = detect_options(sc, clear_environment=True)
         assert opts["collision_check"] and opts["collision_margin"] == COLLISION_MARGIN
-        assert inside(objects, opts["graspable_min"], opts["graspable_max"]).all()
-        assert not inside(environment, opts["graspable_min"], opts["graspable_max"]).any()
-        # The crop is the same either way: the network sees the walls.
-        assert inside(walls, opts["workspace_min"], opts["workspace_max"]).all()
+        assert len(boxes(opts)) == 5  # the table and 4 walls
+        assert not in_boxes(objects, boxes(opts)).any() and in_boxes(environment, boxes(opts)).all()
         without = detect_options(sc, clear_environment=False)
-        assert "graspable_min" not in without
+        assert "keep_out" not in without
         assert (without["workspace_min"], without["workspace_max"]) == (opts["workspace_min"], opts["workspace_max"])
     finally:
         sc.close()
-    # Without a tray the graspable box is the crop: only the table lies outside.
+    # Without a tray the table alone.
     sc = scene.empty_scene(seed=0)
     try:
-        opts = detect_options(sc, clear_environment=True)
-        assert (opts["graspable_min"], opts["graspable_max"]) == (opts["workspace_min"], opts["workspace_max"])
+        assert len(boxes(detect_options(sc, clear_environment=True))) == 1
     finally:
         sc.close()
     # The run records both, so a folder run another way is not resumed.

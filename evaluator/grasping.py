@@ -40,7 +40,8 @@ TABLE_MARGIN = 0.10  # m: table points kept around the objects' footprint (where
 TABLE_POINTS = 3000  # at most this many table points posted (~4 mm apart over the footprint)
 MAX_APPROACH_UP = 0.0  # approach · z above this means the hand comes from below the table
 COLLISION_MARGIN = LabelParams().collision_margin  # the margin the ground-truth labels keep, 2 mm
-# How an attempt asks for grasps (protocol_params): 2 since the service's collision check keeps COLLISION_MARGIN
+# How an attempt asks for grasps (protocol_params). 2: the service's collision check keeps COLLISION_MARGIN, and
+# --clear-environment gives it keep-out boxes (detect_options)
 PROTOCOL = 2
 # m: --clear-environment's keep-out boxes are a tray's walls grown by this, so every point seen on a wall
 # (depth quantisation puts some 0.7 mm off its face) lies in one
@@ -163,8 +164,7 @@ class Attempt:
 
 def protocol_params(args) -> dict:
     """The run parameters of how an attempt asks for and filters grasps, so a folder never mixes two ways:
-    PROTOCOL (2: the service's collision check keeps the 2 mm margin; folders without it were run before) and
-    --clear-environment."""
+    PROTOCOL (folders without it were run before protocol 2) and --clear-environment."""
     return {"protocol": PROTOCOL, "clear_environment": bool(args.clear_environment)}
 
 
@@ -176,13 +176,17 @@ def detect_options(sc, clear_environment: bool) -> dict:
     whose open fingers hold a point in one."""
     lo, hi = camera.WORKSPACE
     box_min, box_max = [lo[0], lo[1], camera.TABLE_CLEARANCE], hi.tolist()
-    options = {"collision_check": True, "collision_margin": COLLISION_MARGIN, "workspace_min": box_min}
-    options["workspace_max"] = box_max
+    options = {
+        "collision_check": True,
+        "collision_margin": COLLISION_MARGIN,
+        "workspace_min": box_min,
+        "workspace_max": box_max,
+    }
     if not clear_environment:
         return options
-    # The table: the points the crop leaves below it, over the whole workspace and a hand's reach around it.
-    reach = 0.1
-    boxes = [[lo[0] - reach, lo[1] - reach, -1.0, hi[0] + reach, hi[1] + reach, camera.TABLE_CLEARANCE]]
+    # The table: below the crop, over the workspace and the margin of table points posted around the objects.
+    m = TABLE_MARGIN
+    boxes = [[lo[0] - m, lo[1] - m, -1.0, hi[0] + m, hi[1] + m, camera.TABLE_CLEARANCE]]
     if sc.tray is not None:
         for centre, half in zip(*scene.tray_walls()):
             c, h = np.asarray(centre), np.asarray(half) + FIXTURE_MARGIN

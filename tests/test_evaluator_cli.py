@@ -36,8 +36,8 @@ def test_every_subcommands_help_exits_0_and_shows_each_default():
         for action in parser._actions:
             if not action.option_strings or action.default in (None, False, argparse.SUPPRESS):
                 continue
-            flag = action.option_strings[-1]
-            (line,) = [" ".join(x.split()) for x in entries if x.startswith(flag[1:] + " ")]
+            flag = action.option_strings[0]  # the help line starts with it (--x, --no-x for a boolean pair)
+            (line,) = [" ".join(x.split()) for x in entries if x.startswith((flag[1:] + " ", flag[1:] + ","))]
             assert "default" in line, f"{name} {flag}: no default in its help: {line!r}"
             if "%(default)" in (action.help or "") or "(default" not in (action.help or ""):
                 assert str(action.default) in line, f"{name} {flag}: default {action.default!r} not shown"

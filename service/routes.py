@@ -96,8 +96,9 @@ DETECT_BODY_DOC = (
     "row), x = (u - cx) z / fx, y = (v - cy) z / fy (the camera frame of OpenCV and Open3D), then moved by "
     "camera_pose. Every form is converted to float32, so the same cloud gives the same grasps in every "
     "form. With JSON, options in the body override the same query parameters. Values the schema "
-    "cannot state are refused with 422: workspace_min above workspace_max in any coordinate, an `up` "
-    "shorter than 1e-6, NaN or infinite coordinates, fewer than min_points points."
+    "cannot state are refused with 422: workspace_min above workspace_max in any coordinate, keep_out not 6 "
+    "numbers a box or a box whose lower corner is above its upper one, an `up` shorter than 1e-6, NaN or "
+    "infinite coordinates, fewer than min_points points."
 )
 
 
@@ -230,7 +231,8 @@ def _parse_batch(kind: str, body, limits):
     openapi_extra=_request_body(
         "A BatchRequest: several clouds with shared options in one request (as fast per cloud as single requests). "
         "Refused with 422 as for POST /detect: "
-        "workspace_min above workspace_max in any coordinate, an `up` shorter than 1e-6, NaN or infinite coordinates, "
+        "workspace_min above workspace_max in any coordinate, keep_out not 6 numbers a box or a box whose lower "
+        "corner is above its upper one, an `up` shorter than 1e-6, NaN or infinite coordinates, "
         "a cloud with fewer than min_points points.",
         False,
     ),

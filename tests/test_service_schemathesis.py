@@ -17,7 +17,8 @@ a request on this CPU) would take the run far past a minute.
 This module is also the CLI's hooks module (SCHEMATHESIS_HOOKS): two things the schema cannot
 state are taught to the generator rather than excused in the checks. The binary bodies (N×3
 float32, .npy) get strategies that make valid clouds, and positive cases are kept only when they
-respect the cross-field rules the service documents (workspace_min <= workspace_max, `up` not
+respect the cross-field rules the service documents (workspace_min <= workspace_max, keep_out
+boxes of 6 numbers with their lower corners below their upper ones, `up` not
 zero, clouds not all one point or one line, the camera parameters only with depth images, and no
 scene options: they may leave fewer than min_points points, refused as documented). PLY, PCD and
 PNG bodies get strategies too.
@@ -134,6 +135,12 @@ def filter_case(context, case):
         lo, hi = options.get("workspace_min"), options.get("workspace_max")
         if isinstance(lo, list) and isinstance(hi, list) and any(a > b for a, b in zip(lo, hi)):
             return False
+        boxes = options.get("keep_out")
+        if isinstance(boxes, list) and boxes:  # 6 numbers a box, each lower corner below its upper one
+            if len(boxes) % 6 or any(
+                boxes[k + i] > boxes[k + 3 + i] for k in range(0, len(boxes), 6) for i in range(3)
+            ):
+                return False
         clouds = [options["points"]] if "points" in options else options.get("clouds") or []
         if any(_degenerate(c) for c in clouds if isinstance(c, list)):
             return False  # identical or collinear points: refused as documented (422, degenerate)

@@ -386,34 +386,12 @@ class Detector:
                 # Back to the input frame: x_in = rotᵀ (x_model + centre).
                 to_input = (rot.T, rot.T @ centres[i])
                 cloud = checked[i] if collision_check else None
-                grasps[i], seconds = self._select(
-                    cand,
-                    prepared[i],
-                    to_input,
-                    cloud,
-                    fixtures[i],
-                    top_k,
-                    max_opening,
-                    collision_budget,
-                    nms_distance,
-                    nms_angle_deg,
-                    margin=collision_margin,
-                )
+                selection = (cand, prepared[i], to_input, cloud, fixtures[i], top_k, max_opening, collision_budget)
+                selection += (nms_distance, nms_angle_deg)
+                grasps[i], seconds = self._select(*selection, margin=collision_margin)
                 collision_s += seconds
                 if collision_check and len(grasps[i]) == 0:
-                    grasps[i], seconds, backed_off[i] = self._backed_off(
-                        cand,
-                        prepared[i],
-                        to_input,
-                        cloud,
-                        fixtures[i],
-                        top_k,
-                        max_opening,
-                        collision_budget,
-                        nms_distance,
-                        nms_angle_deg,
-                        margin=collision_margin,
-                    )
+                    grasps[i], seconds, backed_off[i] = self._backed_off(*selection, margin=collision_margin)
                     collision_s += seconds
         # Every detection of a batch reports the batch's times.
         timings = {

@@ -92,11 +92,12 @@ class Detection:
     backed_off: float = 0.0  # m the grasps were moved back along their approach (Detector._backed_off); 0: not
 
 
-def check_box(box, name: str) -> None:
-    """A (lower, upper) box of two 3-vectors, lower <= upper; else DetectorInputError naming NAME_min."""
+def check_box(box, what: str, field: str) -> None:
+    """A (lower, upper) box of two 3-vectors, lower <= upper; else DetectorInputError naming `field`.
+    `what`: the two corners' names in the message, e.g. "workspace_min {} exceeds workspace_max {}"."""
     lo, hi = (np.asarray(c, dtype=np.float64) for c in box)
     if lo.shape != (3,) or hi.shape != (3,) or (lo > hi).any():
-        raise DetectorInputError(f"{name}_min {lo.tolist()} exceeds {name}_max {hi.tolist()}", f"{name}_min")
+        raise DetectorInputError(what.format(lo.tolist(), hi.tolist()), field)
 
 
 def in_box(points: np.ndarray, box) -> np.ndarray:
@@ -228,7 +229,7 @@ class Detector:
         if int(top_k) < 1:
             raise DetectorInputError(f"top_k must be >= 1, got {top_k}", "top_k")
         if workspace is not None:
-            check_box(workspace, "workspace")
+            check_box(workspace, "workspace_min {} exceeds workspace_max {}", "workspace_min")
         if max_opening is not None:
             if not (np.isfinite(max_opening) and max_opening > 0):
                 raise DetectorInputError(
@@ -268,8 +269,8 @@ class Detector:
         self._check_options(top_k, workspace, max_opening, nms_distance, nms_angle_deg)
         if len(keep_out) > MAX_KEEP_OUT_BOXES:
             raise DetectorInputError(f"at most {MAX_KEEP_OUT_BOXES} keep_out boxes, got {len(keep_out)}", "keep_out")
-        for box in keep_out:
-            check_box(box, "keep_out")
+        for k, box in enumerate(keep_out):
+            check_box(box, f"keep_out box {k}: lower corner {{}} exceeds upper corner {{}}", "keep_out")
         if not (np.isfinite(collision_margin) and 0 <= collision_margin <= MAX_COLLISION_MARGIN):
             raise DetectorInputError(
                 f"collision_margin must lie in [0, {MAX_COLLISION_MARGIN}] m, got {collision_margin!r}",
@@ -461,7 +462,7 @@ class Detector:
         """The first top_k candidates, best first, that pass the filters and survive NMS, in the
         input frame with their widths; and the seconds spent on collision tests.
 
-        Order: max_opening, and min_held (at least that many of `net_points` between the open fingers),
+        Order: max_opening, and min_held (at least that many of `net_points` between the fingers at full opening),
         drop candidates before NMS (a grasp too wide for the hand, or holding nothing, suppresses
         nothing); NMS; then the tests on the survivors: collision (`cloud` is the whole posted
         cloud, or None for no test) and closing region (`fixtures`: the points in the

@@ -162,8 +162,9 @@ def test_keep_out_boxes_drop_exactly_the_grasps_that_hold_a_point_in_one(detecto
             keep_out=keep_out,
             max_collision_tests=len(scene) * top_k,
         )
-    with pytest.raises(DetectorInputError, match="keep_out_min"):
+    with pytest.raises(DetectorInputError, match=r"keep_out box 0: lower corner .* exceeds upper corner") as bad:
         detector.detect(scene, top_k=top_k, keep_out=[(keep_out[0][1], keep_out[0][0])])
+    assert bad.value.field == "keep_out"
 
 
 @pytest.mark.parametrize(

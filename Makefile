@@ -32,6 +32,7 @@ OBJECTS ?= random_urdfs:150+household:150
 SCENES ?= 200
 GROWN_OBJECTS ?= random_urdfs:150+household:350
 GROWN_SCENES ?= 600
+TRAIN_MINUTES ?= 60
 HELDOUT_DATA ?= datasets/heldout_v5
 BUILD := OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0
 dataset: setup
@@ -43,7 +44,7 @@ dataset: setup
 # Fine-tunes the previous checkpoint on objects and scenes, with 1-2 fused views per cloud (the evaluator posts one).
 train: setup-dev
 	OMP_NUM_THREADS=1 $(VENV)/bin/torchrun --standalone --nproc_per_node 2 -m model.train --data $(DATA) --out runs/mixed \
-		--init model/checkpoints/default --max-minutes 60 --epochs 10000 --samples-per-epoch 512 --batch-size 8 \
+		--init model/checkpoints/default --max-minutes $(TRAIN_MINUTES) --epochs 10000 --samples-per-epoch 512 --batch-size 8 \
 		--lr 2e-4 --views 2 --min-views 1 --val-max 40 --threads 1 --seed 4
 
 # The card's AP tables: validation objects and scenes, then the public held-out set.

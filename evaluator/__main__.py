@@ -114,7 +114,16 @@ def _clutter(p):
     p.add_argument("--scene-objects", type=int, default=7, help="objects dropped per scene (the paper: 7)")
 
 
-def _clear_environment(p):
+def _protocol(p):
+    """How an attempt asks the service for grasps (evaluator.grasping.protocol_params, recorded in run.json)."""
+    p.add_argument(
+        "--clearance",
+        type=float,
+        default=None,
+        help="metres the service's collision check keeps around the open hand (its collision_margin; default: "
+        "the protocol's, 0.006): grasps that fill the hand or pass a finger a hair from a neighbour meet the "
+        "sides the camera did not see; 0.002, the client's own approach test, was protocol 2",
+    )
     p.add_argument(
         "--clear-environment",
         action=argparse.BooleanOptionalAction,
@@ -172,9 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     for name, extra, text in [
         ("ap", [_ap], "grasp AP (AP_H, AP_E) on dataset clouds through /detect"),
-        ("single", [_single, _clear_environment], "single-object grasping trials in PyBullet"),
-        ("clutter", [_clutter, _clear_environment], "clutter removal scenes in PyBullet"),
-        ("all", [_ap, _single, _clutter, _clear_environment], "ap, single and clutter into one report"),
+        ("single", [_single, _protocol], "single-object grasping trials in PyBullet"),
+        ("clutter", [_clutter, _protocol], "clutter removal scenes in PyBullet"),
+        ("all", [_ap, _single, _clutter, _protocol], "ap, single and clutter into one report"),
     ]:
         p = sub.add_parser(name, help=text)
         _common(p)
@@ -299,6 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     for flag in ("timeout", "prepare_timeout"):
         if getattr(args, flag, None) is not None and not getattr(args, flag) > 0:
             parser.error(f"--{flag.replace('_', '-')} must be a positive number of seconds")
+    if getattr(args, "clearance", None) is not None and not args.clearance >= 0:
+        parser.error("--clearance must be a non-negative number of metres")
     if getattr(args, "scale", None) is not None and not args.scale > 0:
         parser.error("--scale must be a positive number (metres per mesh unit)")
     if args.command == "view":

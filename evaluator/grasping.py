@@ -4,12 +4,14 @@
 
 The camera sees the objects and the table. The service gets the whole scene cloud with a
 workspace crop above the table top, so the network sees the objects only while its collision
-check (collision_check=true: the gripper body, opened to the maximum, against every posted point)
-also tests the hand against the visible table and the other objects. Client side, with the same
-collision test (model.gripper), grasps are dropped whose approach points upwards (the hand would
-come from below the table) or whose straight approach from the pre-grasp pose hits the cloud. With
---clear-environment (the default), the service is also given keep-out boxes, the table top and the
-tray's walls: no grasp holds a point of either between its open fingers.
+check (collision_check=true: the gripper body, opened to the maximum and grown by --clearance,
+against every posted point) also tests the hand against the visible table and the other objects.
+When no grasp keeps that clearance (flat objects), the attempt asks again with the 2 mm margin of
+the client's own test. Client side, with the same collision test (model.gripper), grasps are
+dropped whose approach points upwards (the hand would come from below the table) or whose straight
+approach from the pre-grasp pose hits the cloud. With --clear-environment (the default), the
+service is also given keep-out boxes, the table top and the tray's walls: no grasp holds a point
+of either between its open fingers.
 The sim gripper of the world executes the first feasible grasp in the service's ranking.
 Each attempt also takes a picture for the report (`Attempt.picture`); the task keeps the ones
 the report needs (`save_picture`).
@@ -40,9 +42,12 @@ TABLE_MARGIN = 0.10  # m: table points kept around the objects' footprint (where
 TABLE_POINTS = 3000  # at most this many table points posted (~4 mm apart over the footprint)
 MAX_APPROACH_UP = 0.0  # approach · z above this means the hand comes from below the table
 COLLISION_MARGIN = LabelParams().collision_margin  # the margin the ground-truth labels keep, 2 mm
+# m: the clearance the service's collision check keeps around the open hand (--clearance). The camera sees one side
+# of each object: a grasp that fills the hand, or passes a finger a hair from a neighbour, meets what it did not see.
+CLEARANCE = 0.006
 # How an attempt asks for grasps (protocol_params). 2: the service's collision check keeps COLLISION_MARGIN, and
-# --clear-environment gives it keep-out boxes (detect_options)
-PROTOCOL = 2
+# --clear-environment gives it keep-out boxes (detect_options); 3: the check keeps --clearance instead
+PROTOCOL = 3
 # m: --clear-environment's keep-out boxes are a tray's walls grown by this, so every point seen on a wall
 # (depth quantisation puts some 0.7 mm off its face) lies in one
 FIXTURE_MARGIN = 0.0015
@@ -63,6 +68,7 @@ def worker_context(config: dict) -> dict:
         "models": object_sets.ModelCache(object_sets.specs_from_dicts(config["objects"])),
         "top_k": config["top_k"],
         "clear_environment": bool(config.get("clear_environment", False)),
+        "clearance": float(config.get("clearance", CLEARANCE)),
         "min_points": int(info.get("min_points", 1)),
         "images": Path(config["out"]) / "images",
     }
@@ -164,21 +170,22 @@ class Attempt:
 
 def protocol_params(args) -> dict:
     """The run parameters of how an attempt asks for and filters grasps, so a folder never mixes two ways:
-    PROTOCOL (folders without it were run before protocol 2) and --clear-environment."""
-    return {"protocol": PROTOCOL, "clear_environment": bool(args.clear_environment)}
+    PROTOCOL (folders without it were run before protocol 2), --clear-environment and --clearance."""
+    clearance = CLEARANCE if getattr(args, "clearance", None) is None else float(args.clearance)
+    return {"protocol": PROTOCOL, "clear_environment": bool(args.clear_environment), "clearance": clearance}
 
 
-def detect_options(sc, clear_environment: bool) -> dict:
-    """The service's options for an attempt in scene `sc`: the collision check with the labels' 2 mm margin
-    (the margin of the client's own approach test, so the service's top_k are grasps that test can pass), and
-    a crop above the table top, so the network sees the objects (and a tray's walls). With clear_environment,
-    also keep-out boxes, the table top and a tray's walls (grown by FIXTURE_MARGIN): the service drops grasps
-    whose open fingers hold a point in one."""
+def detect_options(sc, clear_environment: bool, clearance: float = CLEARANCE) -> dict:
+    """The service's options for an attempt in scene `sc`: the collision check keeping `clearance` around the
+    open hand (at least the 2 mm of the client's own approach test, so the service's top_k are grasps that test
+    can pass), and a crop above the table top, so the network sees the objects (and a tray's walls). With
+    clear_environment, also keep-out boxes, the table top and a tray's walls (grown by FIXTURE_MARGIN): the
+    service drops grasps whose open fingers hold a point in one."""
     lo, hi = camera.WORKSPACE
     box_min, box_max = [lo[0], lo[1], camera.TABLE_CLEARANCE], hi.tolist()
     options = {
         "collision_check": True,
-        "collision_margin": COLLISION_MARGIN,
+        "collision_margin": clearance,
         "workspace_min": box_min,
         "workspace_max": box_max,
     }
@@ -220,8 +227,13 @@ def attempt(ctx: dict, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int,
     if len(objects) < min_points:
         return nothing_executed("too_few_points")
     cloud = np.concatenate([objects, table])
-    det = client.detect(cloud, top_k=top_k, **detect_options(sc, ctx["clear_environment"]))
+    det = client.detect(cloud, top_k=top_k, **detect_options(sc, ctx["clear_environment"], ctx["clearance"]))
     out.timings["detect_s"].append(det.latency_s)
+    if ctx["clearance"] > COLLISION_MARGIN and not kept_clearance(det):
+        # Nothing keeps the clearance (a flat object: the fingertips reach the table): rather than a grasp backed
+        # off farther, which holds less of the object, one with the approach test's own margin.
+        det = client.detect(cloud, top_k=top_k, **detect_options(sc, ctx["clear_environment"], COLLISION_MARGIN))
+        out.timings["detect_s"].append(det.latency_s)
     g = det.grasps
     out.cloud, out.grasps = cloud, g
     out.n_grasps = len(g)
@@ -247,6 +259,11 @@ def attempt(ctx: dict, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int,
     if result.closed_on is not None:
         out.closed_on = [touched_names(sc, finger, out.target_body) for finger in result.closed_on]
     return out
+
+
+def kept_clearance(det) -> bool:
+    """Whether the service found grasps free at the asked margin: some, and not moved back (`backed_off`)."""
+    return len(det.grasps) > 0 and not any(w.get("code") == "backed_off" for w in det.warnings)
 
 
 def touched_names(sc, bodies, target: int) -> list[str]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 import pytest
-from conftest import REPO, box_scene, serve
+from conftest import REPO, box_scene, plate_scene, serve
 
 from evaluator.client import GraspClient, RequestRejected
 from service.formats import back_project
@@ -60,3 +60,22 @@ def test_bearer_token(tmp_path):
             assert len(client.detect(CLOUD, top_k=2).grasps) == 2
         with GraspClient(server.url) as client, pytest.raises(RequestRejected, match="401"):
             client.detect(CLOUD, top_k=2)
+
+
+def test_the_evaluator_reads_no_grasp_or_a_backed_off_one_as_no_clearance_kept(client):
+    """evaluator.grasping asks again with its approach test's 2 mm margin when nothing kept --clearance: what it
+    reads is an empty answer or the service's `backed_off` warning."""
+    from evaluator.grasping import COLLISION_MARGIN, kept_clearance
+
+    workspace = {"workspace_min": [-0.25, -0.25, 0.002], "workspace_max": [0.25, 0.25, 0.3]}
+
+    def ask(cloud, margin):
+        return client.detect(cloud, top_k=10, collision_check=True, collision_margin=margin, **workspace)
+
+    box = ask(CLOUD, 0.006)
+    assert len(box.grasps) == 10 and kept_clearance(box)
+    # The 5 mm plate: 6 mm of clearance under the fingertips leaves them above it, holding nothing; at 2 mm the
+    # service backs its grasps off the table.
+    assert len(ask(plate_scene(), 0.006).grasps) == 0 and not kept_clearance(ask(plate_scene(), 0.006))
+    backed = ask(plate_scene(), COLLISION_MARGIN)
+    assert len(backed.grasps) == 10 and not kept_clearance(backed)

@@ -55,3 +55,13 @@ def test_report_on_a_folder_without_a_run_exits_2_naming_out(tmp_path):
     run = evaluator("report", "--out", str(empty))
     assert run.returncode == 2 and "--out" in run.stderr and "trials.jsonl" in run.stderr
     assert list(empty.iterdir()) == []
+
+
+def test_clearance_shows_the_protocols_value_and_a_negative_one_exits_2_naming_it():
+    from evaluator.grasping import CLEARANCE
+
+    run = evaluator("single", "--help")
+    (line,) = [" ".join(x.split()) for x in run.stdout.split("\n  -") if x.startswith("-clearance ")]
+    assert f"the protocol's, {CLEARANCE}" in line
+    run = evaluator("single", "--clearance", "-0.001", "--url", "http://127.0.0.1:9")
+    assert run.returncode == 2 and "--clearance must be a non-negative number" in run.stderr, run.stderr

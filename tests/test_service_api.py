@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, box_scene
+from conftest import REPO, box_scene, plate_scene
 
 from model.geometry import Grasps, quaternion_to_matrix
 from model.gripper import DEFAULT_GRIPPER, closing_region_mask, gripper_collides
@@ -170,13 +170,7 @@ def test_a_keep_out_box_drops_exactly_the_grasps_that_would_close_on_a_bin_wall(
 
 
 def test_a_flat_object_gets_grasps_backed_off_from_the_table_with_a_warning(http):
-    # A 5 mm plate: the shipped model centres the hand on it, where the fingertips dip into the table.
-    rng = np.random.default_rng(0)
-    top = np.column_stack([rng.uniform(-0.025, 0.025, 1500), rng.uniform(-0.0225, 0.0225, 1500), np.full(1500, 0.005)])
-    side = np.column_stack([np.full(200, 0.025), rng.uniform(-0.0225, 0.0225, 200), rng.uniform(0, 0.005, 200)])
-    table = np.column_stack([rng.uniform(-0.15, 0.15, (1500, 2)), np.zeros(1500)])
-    table = table[(np.abs(table[:, 0]) > 0.025) | (np.abs(table[:, 1]) > 0.0225)]
-    scene = np.concatenate([top, side, table]).astype(np.float32)
+    scene = plate_scene()
     box = {"workspace_min": [-0.25, -0.25, 0.002], "workspace_max": [0.25, 0.25, 0.3]}
     result = detect(http, scene, top_k=10, collision_check=True, **box)
     assert [w["code"] for w in result["warnings"]] == ["backed_off"]

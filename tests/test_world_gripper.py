@@ -165,7 +165,7 @@ def test_the_hand_must_clear_the_tray_walls(tray):
 def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_keep_out_boxes():
     import argparse
 
-    from evaluator.grasping import COLLISION_MARGIN, PROTOCOL, detect_options, protocol_params, render_scene_cloud
+    from evaluator.grasping import CLEARANCE, PROTOCOL, detect_options, protocol_params, render_scene_cloud
     from model.detector import in_boxes
 
     def boxes(opts):
@@ -183,7 +183,8 @@ def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_ke
         objects, _, environment = render_scene_cloud(sc.client, camera_pose, seed=0, walls=(sc.tray,))
         assert len(objects) > 200 and len(environment) > 200
         opts = detect_options(sc, clear_environment=True)
-        assert opts["collision_check"] and opts["collision_margin"] == COLLISION_MARGIN
+        assert opts["collision_check"] and opts["collision_margin"] == CLEARANCE
+        assert detect_options(sc, clear_environment=True, clearance=0.002)["collision_margin"] == 0.002
         assert len(boxes(opts)) == 5  # the table and 4 walls
         assert not in_boxes(objects, boxes(opts)).any() and in_boxes(environment, boxes(opts)).all()
         without = detect_options(sc, clear_environment=False)
@@ -198,7 +199,9 @@ def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_ke
     finally:
         sc.close()
     # The run records both, so a folder run another way is not resumed.
-    assert protocol_params(argparse.Namespace(clear_environment=False)) == {
+    assert protocol_params(argparse.Namespace(clear_environment=False, clearance=None)) == {
         "protocol": PROTOCOL,
         "clear_environment": False,
+        "clearance": CLEARANCE,
     }
+    assert protocol_params(argparse.Namespace(clear_environment=True, clearance=0.01))["clearance"] == 0.01

@@ -46,7 +46,8 @@ COLLISION_MARGIN = LabelParams().collision_margin  # the margin the ground-truth
 # of each object: a grasp that fills the hand, or passes a finger a hair from a neighbour, meets what it did not see.
 CLEARANCE = 0.006
 # How an attempt asks for grasps (protocol_params). 2: the service's collision check keeps COLLISION_MARGIN, and
-# --clear-environment gives it keep-out boxes (detect_options); 3: the check keeps --clearance instead
+# --clear-environment gives it keep-out boxes (detect_options); 3: the check keeps --clearance instead, and an attempt
+# asks again with COLLISION_MARGIN when nothing keeps it (attempt)
 PROTOCOL = 3
 # m: --clear-environment's keep-out boxes are a tray's walls grown by this, so every point seen on a wall
 # (depth quantisation puts some 0.7 mm off its face) lies in one

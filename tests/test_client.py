@@ -76,6 +76,7 @@ def test_the_evaluator_reads_no_grasp_or_a_backed_off_one_as_no_clearance_kept(c
     assert len(box.grasps) == 10 and kept_clearance(box)
     # The 5 mm plate: 6 mm of clearance under the fingertips leaves them above it, holding nothing; at 2 mm the
     # service backs its grasps off the table.
-    assert len(ask(plate_scene(), 0.006).grasps) == 0 and not kept_clearance(ask(plate_scene(), 0.006))
+    kept_none = ask(plate_scene(), 0.006)
+    assert len(kept_none.grasps) == 0 and not kept_clearance(kept_none)
     backed = ask(plate_scene(), COLLISION_MARGIN)
     assert len(backed.grasps) == 10 and not kept_clearance(backed)

@@ -89,7 +89,7 @@ def params(args) -> dict:
             f"the set has {len(specs)}"
         )
     return {
-        "objects": [s.to_dict() for s in specs],
+        "objects": [s.portable_dict() for s in specs],
         "top_k": args.top_k,
         "scene_objects": args.scene_objects,
         **protocol_params(args),

@@ -41,7 +41,7 @@ def resolve(
 
 
 def specs_from_dicts(items: list[dict]) -> dict[str, world_objects.ObjectSpec]:
-    return {d["name"]: world_objects.ObjectSpec(**d) for d in items}
+    return {d["name"]: world_objects.ObjectSpec.from_dict(d) for d in items}
 
 
 class ModelCache:
@@ -74,7 +74,7 @@ def prepare(
     from .runner import run_trials
 
     todo = [
-        {"key": f"{PREPARE_TASK}/{s.name}", "object": s.name, "spec": s.to_dict()}
+        {"key": f"{PREPARE_TASK}/{s.name}", "object": s.name, "spec": s.portable_dict()}
         for s in specs
         if not world_objects.is_prepared(s)
     ]
@@ -109,7 +109,8 @@ def setup(config: dict) -> dict:
 
 def run_trial(ctx: dict, spec: dict) -> dict:
     t0 = time.perf_counter()
-    model = world_objects.load_object(world_objects.ObjectSpec(**spec["spec"]))  # BrokenMeshError -> an error record
+    # A BrokenMeshError becomes an error record.
+    model = world_objects.load_object(world_objects.ObjectSpec.from_dict(spec["spec"]))
     return {
         "outcome": "ok",
         "reason": "",

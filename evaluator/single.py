@@ -29,7 +29,7 @@ TASK = "single"
 
 def params(args) -> dict:
     specs = object_sets.resolve(args.objects, args.scale, args.max_objects)
-    return {"objects": [s.to_dict() for s in specs], "top_k": args.top_k, **protocol_params(args)}
+    return {"objects": [s.portable_dict() for s in specs], "top_k": args.top_k, **protocol_params(args)}
 
 
 def specs(args) -> list[dict]:

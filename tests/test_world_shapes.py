@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from evaluator import single
 from evaluator.world import objects, shapes, sources
 from model.gripper import DEFAULT_GRIPPER
 
@@ -92,7 +93,7 @@ def test_heldout_set_is_val_only_and_the_builder_refuses_it_for_training(tmp_pat
 
     assert {k for _, k in select_objects(args("heldout"))} == {"val"}
     # A copy of the duck in a user's folder is the duck: refused as training data, by name.
-    shutil.copy(sources.pybullet_data_dir() / "duck_vhacd.obj", tmp_path / "my_duck.obj")
+    shutil.copy(objects.pybullet_data_dir() / "duck_vhacd.obj", tmp_path / "my_duck.obj")
     shapes.make_shape(0, 0).mesh().export(tmp_path / "box.obj")  # two objects: both in the train part
     train_only = args(str(tmp_path), "train")
     with pytest.raises(SystemExit, match=r"held-out set.*my_duck \(= heldout_duck"):
@@ -100,6 +101,26 @@ def test_heldout_set_is_val_only_and_the_builder_refuses_it_for_training(tmp_pat
     with pytest.raises(sources.HeldOutError):
         sources.refuse_heldout(sources.heldout_objects()[:1])
     sources.refuse_heldout(objects.random_urdfs_objects()[:50])  # random_urdfs pass
+
+
+def test_a_runs_records_name_pybullet_data_meshes_relative_to_the_package(tmp_path):
+    """A results folder stores its objects' specs; a held-out or random_urdfs mesh is named relative to
+    pybullet_data, so a folder resumes from another checkout (another .venv) or on another node."""
+    specs = single.params(
+        Namespace(objects="heldout", scale=None, max_objects=None, top_k=10, clear_environment=False, clearance=None)
+    )["objects"]
+    duck = next(d for d in specs if d["name"] == "heldout_duck")
+    assert duck["mesh_path"] == objects.PYBULLET_DATA + "duck_vhacd.obj"
+    assert objects.ObjectSpec.from_dict(duck) == next(s for s in sources.heldout_objects() if s.name == "heldout_duck")
+    # The same package reached through another path (a checkout whose .venv is a link) is recorded the same.
+    (tmp_path / "other_venv").symlink_to(objects.pybullet_data_dir())
+    linked = objects.ObjectSpec("heldout_duck", str(tmp_path / "other_venv" / "duck_vhacd.obj"), 0.05, 0.1)
+    assert linked.portable_dict() == duck
+    block = objects.random_urdfs_objects()[0]
+    assert block.portable_dict()["mesh_path"] == objects.PYBULLET_DATA + "random_urdfs/000/000.obj"
+    # A user's own mesh keeps its path.
+    own = objects.ObjectSpec("mine", str(tmp_path / "mine.obj"), 1.0)
+    assert own.portable_dict() == own.to_dict() and objects.ObjectSpec.from_dict(own.portable_dict()) == own
 
 
 @pytest.mark.slow

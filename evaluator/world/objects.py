@@ -64,14 +64,38 @@ class ObjectSpec:
             del d["broken"]  # a sound spec's key (spec_key) stays what it was before this field existed
         return d
 
+    def portable_dict(self) -> dict:
+        """to_dict() with a mesh inside pybullet_data named relative to it ("pybullet_data:duck.obj"),
+        as a run's records store it: the same object in any checkout's environment and on any node."""
+        d = self.to_dict()
+        root = pybullet_data_dir().resolve()
+        mesh = Path(self.mesh_path).resolve()
+        if mesh.is_relative_to(root):
+            d["mesh_path"] = PYBULLET_DATA + mesh.relative_to(root).as_posix()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ObjectSpec:
+        """The spec of to_dict() or portable_dict(), its mesh path local to this environment."""
+        mesh = d["mesh_path"]
+        if mesh.startswith(PYBULLET_DATA):
+            mesh = str(pybullet_data_dir() / mesh.removeprefix(PYBULLET_DATA))
+        return cls(**{**d, "mesh_path": mesh})
+
 
 # --------------------------------------------------------------------------- object sets
 
+PYBULLET_DATA = "pybullet_data:"  # a portable mesh path's prefix: relative to the installed pybullet_data
 
-def random_urdfs_dir() -> Path:
+
+def pybullet_data_dir() -> Path:
     import pybullet_data
 
-    return Path(pybullet_data.getDataPath()) / "random_urdfs"
+    return Path(pybullet_data.getDataPath())
+
+
+def random_urdfs_dir() -> Path:
+    return pybullet_data_dir() / "random_urdfs"
 
 
 def random_urdfs_objects() -> list[ObjectSpec]:

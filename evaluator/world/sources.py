@@ -47,21 +47,15 @@ class HeldOutError(ValueError):
     """A held-out object was about to go into training; the message names it."""
 
 
-def pybullet_data_dir() -> Path:
-    import pybullet_data
-
-    return Path(pybullet_data.getDataPath())
-
-
 def heldout_objects() -> list[objects.ObjectSpec]:
-    root = pybullet_data_dir()
+    root = objects.pybullet_data_dir()
     return [objects.ObjectSpec(name, str(root / mesh), scale, mass) for name, mesh, scale, mass, _ in HELDOUT]
 
 
 @lru_cache(maxsize=1)
 def _heldout_fingerprints() -> dict[str, str]:
     """sha256 of every held-out mesh file (collision and visual) -> the held-out object's name."""
-    root = pybullet_data_dir()
+    root = objects.pybullet_data_dir()
     return {_sha256(root / f): name for name, mesh, _, _, others in HELDOUT for f in (mesh, *others)}
 
 

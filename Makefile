@@ -32,7 +32,7 @@ OBJECTS ?= random_urdfs:150+household:150
 SCENES ?= 200
 GROWN_OBJECTS ?= random_urdfs:150+household:350
 GROWN_SCENES ?= 600
-TRAIN_MINUTES ?= 60
+TRAIN_MINUTES ?= 45  # the shipped checkpoint's run (985116ef, from 81e47603)
 HELDOUT_DATA ?= datasets/heldout_v5
 BUILD := OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0
 dataset: setup

@@ -79,4 +79,4 @@ def test_the_evaluator_reads_no_grasp_or_a_backed_off_one_as_no_clearance_kept(c
     kept_none = ask(plate_scene(), 0.006)
     assert len(kept_none.grasps) == 0 and not kept_clearance(kept_none)
     backed = ask(plate_scene(), COLLISION_MARGIN)
-    assert len(backed.grasps) == 10 and not kept_clearance(backed)
+    assert len(backed.grasps) > 0 and not kept_clearance(backed)

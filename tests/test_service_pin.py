@@ -3,8 +3,9 @@ after rounding, across refactorings of the service and the Detector.
 
 The hashes were computed with the code of 2026-12-16 (before the service and Detector were
 restructured for issues 11 and 14) and recomputed, unchanged code, for the shipped checkpoints
-d2f2f3b8 (the fine-tune on household shapes and clutter scenes) and 81e47603 (its fine-tune on
-mixed_v6 with 1-2 views per cloud). They move, on purpose, only when
+d2f2f3b8 (the fine-tune on household shapes and clutter scenes), 81e47603 (its fine-tune on
+mixed_v6 with 1-2 views per cloud) and 985116ef (its fine-tune on mixed_v6 with version-2 scene
+labels). They move, on purpose, only when
 the model changes (retraining, a new shipped checkpoint) or when the clouds change (the box scene
 in conftest, other world changes); then recompute them with `PIN_PRINT=1 pytest -s` on this file
 and say why in the commit. Any other change that moves them changed the results.
@@ -44,11 +45,11 @@ CASES = [
 ]
 
 PINS = {
-    "default": "4715fe7a822cd867235bd22d1eb8ee0fe052856d26e77521435bed3b3b7b57a0",
-    "collision": "066f848550ae7ead7c00a4f67f39dc2b1d4018a6e45518fe921e1ee34f3c492f",
-    "crop": "0a9ace8b7e3c2d3bfcd94e1f02dcab0a40d4f2f81d4992da719422b3600ee406",
-    "max_opening": "e1d01e6f741ec021cac85df0750e4f4c4edc8f022c7d643ea8872aba639e5784",
-    "everything": "24ff01ae975a4ba63c6838767bf3570d492e8a15e42885b4d4c71cea2d5fb83e",
+    "default": "e0a2f2610faadc26fdac435524018f172f1008a22905d784d6c105c321ed3cfd",
+    "collision": "4f5c3b57977b1bf05cc13beb426f5da4ed02558042a62d11d2aa0c412bffc088",
+    "crop": "428314ec0afb55b05e657bafcf5a9193381073296932db79af0bfa9575511e6a",
+    "max_opening": "2bc4772957e97ce11fb43d289e9f4db8676f25c9fc9ae4a943af956d4690402d",
+    "everything": "bafa4e73277fd661622721f4f3c6fbb303b3eed46d8eed0a1febfdc121097f99",
 }
 
 

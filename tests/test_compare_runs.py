@@ -1,0 +1,82 @@
+"""scripts/compare_runs.py pairs two results folders' trials by key: records written as the evaluator's
+ResultsStore writes them (a later line for a key wins, an error is a failure, a key in one folder only
+does not count)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from evaluator.results import ResultsStore, error_record
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def single(i: int, won: bool, reason: str = "dropped") -> dict:
+    return {
+        "task": "single",
+        "key": f"single/{i:05d}",
+        "outcome": "success" if won else "failure",
+        "reason": "success" if won else reason,
+    }
+
+
+def scene(i: int, attempts: list[bool], n_objects: int = 3) -> dict:
+    recs = [{"outcome": "success" if w else "failure", "reason": "success" if w else "empty_grasp"} for w in attempts]
+    removed = sum(attempts)
+    return {
+        "task": "clutter",
+        "key": f"clutter/{i:04d}",
+        "outcome": "success" if removed == n_objects else "failure",
+        "attempts": recs,
+        "removed": removed,
+        "n_objects": n_objects,
+    }
+
+
+def compare(a: Path, b: Path) -> dict:
+    res = subprocess.run(
+        [sys.executable, str(REPO / "scripts" / "compare_runs.py"), str(a), str(b), "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return json.loads(res.stdout)
+
+
+def test_trials_pair_by_key_and_each_side_names_what_it_won(tmp_path):
+    a, b = ResultsStore(tmp_path / "a"), ResultsStore(tmp_path / "b")
+    for r in (single(0, True), single(1, False), single(1, True), single(2, False), single(3, True)):
+        a.append(r)  # single/00001 failed, then its rerun line succeeded: the later line wins
+    for r in (single(0, True), single(1, False, "contact_before_closing"), single(2, True), single(9, True)):
+        b.append(r)
+    a.append({**single(4, False), **error_record("timeout", "ran past 600 s")})
+    b.append(single(4, True))
+    a.append(scene(0, [True, True, True]))
+    a.append(scene(1, [True, False, False, False]))
+    b.append(scene(0, [True, False, True, True]))
+    b.append(scene(1, [True, True, True]))
+
+    out = compare(tmp_path / "a", tmp_path / "b")
+    s, c = out["single"], out["clutter"]
+    assert s["trials"] == 4  # 00000-00002 and 00004; 00003 and 00009 are in one folder only
+    assert s["successes"] == [2, 3]
+    assert s["won_by_a"] == ["single/00001"] and s["won_by_b"] == ["single/00002", "single/00004"]
+    assert s["failures"][0] == {"dropped": 1, "ran past 600 s": 1}
+    assert s["failures"][1] == {"contact_before_closing": 1}
+    assert c["scenes"] == 2 and c["won_by_a"] == [] and c["won_by_b"] == ["clutter/0001"]
+    assert c["a"]["grasps"] == [4, 7] and c["b"]["grasps"] == [6, 7]
+    assert c["a"]["cleared"] == [4, 6] and c["a"]["completed"] == 1 and c["b"]["completed"] == 2
+    assert c["a"]["failures"] == {"empty_grasp": 3}
+
+
+def test_a_folder_without_trials_is_named(tmp_path):
+    (tmp_path / "empty").mkdir()
+    res = subprocess.run(
+        [sys.executable, str(REPO / "scripts" / "compare_runs.py"), str(tmp_path / "empty"), str(tmp_path / "empty")],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 1 and "empty: no trials.jsonl" in res.stderr

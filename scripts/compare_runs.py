@@ -5,8 +5,9 @@ and the trials each folder won that the other lost.
     python scripts/compare_runs.py runs/headline/val runs/headline_p3/val
 
 Trials pair by key (single/00042, clutter/0007): the same key is the same seeded trial, so a gained or
-lost trial is the change, not a different draw. Only keys both folders hold count; an error record
-counts as a failure (the README's figures leave errors out, and their runs had none).
+lost trial is the change, not a different draw. Only keys both folders hold count. The rates are the
+tasks' own summaries (evaluator.single/clutter.summarize, as in summary.json: errors are left out of
+the denominator) of those paired trials.
 """
 
 from __future__ import annotations
@@ -14,11 +15,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections import Counter
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from evaluator import clutter, single  # noqa: E402
 from evaluator.results import ResultsStore  # noqa: E402
 
 
@@ -28,44 +29,24 @@ def records(folder: Path, task: str) -> dict[str, dict]:
     return {r["key"]: r for r in ResultsStore(folder).records(task)}
 
 
-def won(record: dict) -> bool:
-    return record["outcome"] == "success"
-
-
-def compare_single(a: dict[str, dict], b: dict[str, dict]) -> dict:
-    keys = sorted(set(a) & set(b))
-    return {
-        "trials": len(keys),
-        "successes": [sum(won(r[k]) for k in keys) for r in (a, b)],
-        "won_by_a": [k for k in keys if won(a[k]) and not won(b[k])],
-        "won_by_b": [k for k in keys if won(b[k]) and not won(a[k])],
-        "failures": [dict(Counter(r[k]["reason"] for k in keys if not won(r[k])).most_common()) for r in (a, b)],
-    }
-
-
-def compare_clutter(a: dict[str, dict], b: dict[str, dict]) -> dict:
+def compare(a: dict[str, dict], b: dict[str, dict], summarize) -> dict:
+    """Each folder's summary of the paired trials, and the keys each one won that the other did not."""
     keys = sorted(set(a) & set(b))
 
-    def totals(run: dict[str, dict]) -> dict:
-        attempts = [x for k in keys for x in run[k].get("attempts", [])]
-        return {
-            "completed": sum(won(run[k]) for k in keys),
-            "grasps": [sum(won(x) for x in attempts), len(attempts)],
-            "cleared": [sum(run[k].get("removed", 0) for k in keys), sum(run[k].get("n_objects", 0) for k in keys)],
-            "failures": dict(Counter(x["reason"] for x in attempts if not won(x)).most_common()),
-        }
+    def won(r: dict) -> bool:
+        return r["outcome"] == "success"
 
     return {
-        "scenes": len(keys),
-        "a": totals(a),
-        "b": totals(b),
+        "paired": len(keys),
+        "a": summarize([a[k] for k in keys]),
+        "b": summarize([b[k] for k in keys]),
         "won_by_a": [k for k in keys if won(a[k]) and not won(b[k])],
         "won_by_b": [k for k in keys if won(b[k]) and not won(a[k])],
     }
 
 
-def pct(n: int, d: int) -> str:
-    return f"{n}/{d} = {100 * n / d:.1f}%" if d else "-"
+def rate(r: dict) -> str:
+    return f"{r['successes']}/{r['trials']} = {100 * r['rate']:.1f}%" if r["trials"] else "-"
 
 
 def main(argv=None) -> int:
@@ -75,33 +56,32 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true", help="print the comparison as JSON")
     args = ap.parse_args(argv)
     out = {
-        "single": compare_single(records(args.a, "single"), records(args.b, "single")),
-        "clutter": compare_clutter(records(args.a, "clutter"), records(args.b, "clutter")),
+        name: compare(records(args.a, name), records(args.b, name), task.summarize)
+        for name, task in (("single", single), ("clutter", clutter))
     }
+    s, c = out["single"], out["clutter"]
     if args.json:
         print(json.dumps(out, indent=1))
-        return 0
-    s, c = out["single"], out["clutter"]
-    if s["trials"]:
-        print(
-            f"single, {s['trials']} paired trials: A {pct(s['successes'][0], s['trials'])}, "
-            f"B {pct(s['successes'][1], s['trials'])}; A won {len(s['won_by_a'])}, B won {len(s['won_by_b'])}"
-        )
-        for name, failures in zip("AB", s["failures"]):
-            print(f"  {name}'s failures: {failures}")
-    if c["scenes"]:
-        print(
-            f"clutter, {c['scenes']} paired scenes; A won {len(c['won_by_a'])} {c['won_by_a']}, "
-            f"B won {len(c['won_by_b'])} {c['won_by_b']}"
-        )
-        for name in "ab":
-            t = c[name]
+    elif s["paired"] or c["paired"]:
+        if s["paired"]:
+            print(f"single, {s['paired']} paired trials; A won {len(s['won_by_a'])}, B won {len(s['won_by_b'])}")
+            for name in "ab":
+                t = s[name]
+                print(f"  {name.upper()}: {rate(t['success'])}; {t['errors']} errors; failures {t['reasons']}")
+        if c["paired"]:
             print(
-                f"  {name.upper()}: completion {pct(t['completed'], c['scenes'])}, grasp success {pct(*t['grasps'])}, "
-                f"cleared {pct(*t['cleared'])}; failures {t['failures']}"
+                f"clutter, {c['paired']} paired scenes; A won {len(c['won_by_a'])} {c['won_by_a']}, "
+                f"B won {len(c['won_by_b'])} {c['won_by_b']}"
             )
-    if not (s["trials"] or c["scenes"]):
-        print("the two folders share no single or clutter trial (other seeds, objects or tasks?)")
+            for name in "ab":
+                t = c[name]
+                failed = {k: n for k, n in t["attempt_reasons"].items() if k != "success"}
+                print(
+                    f"  {name.upper()}: completion {rate(t['completion'])}, grasp success {rate(t['grasp_success'])}, "
+                    f"cleared {100 * t['percent_cleared']:.1f}%; {t['errors']} errors; failed attempts {failed}"
+                )
+    if not (s["paired"] or c["paired"]):
+        print("the two folders share no single or clutter trial (other seeds, objects or tasks?)", file=sys.stderr)
         return 1
     return 0
 

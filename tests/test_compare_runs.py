@@ -1,6 +1,6 @@
 """scripts/compare_runs.py pairs two results folders' trials by key: records written as the evaluator's
-ResultsStore writes them (a later line for a key wins, an error is a failure, a key in one folder only
-does not count)."""
+ResultsStore writes them (a later line for a key wins, a key in one folder only does not count), summed
+as the tasks' own summaries sum them (an error is left out of the rate and counted apart)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ def single(i: int, won: bool, reason: str = "dropped") -> dict:
     return {
         "task": "single",
         "key": f"single/{i:05d}",
+        "object": "box",
         "outcome": "success" if won else "failure",
         "reason": "success" if won else reason,
     }
@@ -29,7 +30,10 @@ def scene(i: int, attempts: list[bool], n_objects: int = 3) -> dict:
     return {
         "task": "clutter",
         "key": f"clutter/{i:04d}",
+        "objects": [f"o{j}" for j in range(n_objects)],
         "outcome": "success" if removed == n_objects else "failure",
+        "reason": "cleared" if removed == n_objects else "three failures on one object",
+        "remaining": [f"o{j}" for j in range(removed, n_objects)],
         "attempts": recs,
         "removed": removed,
         "n_objects": n_objects,
@@ -61,15 +65,17 @@ def test_trials_pair_by_key_and_each_side_names_what_it_won(tmp_path):
 
     out = compare(tmp_path / "a", tmp_path / "b")
     s, c = out["single"], out["clutter"]
-    assert s["trials"] == 4  # 00000-00002 and 00004; 00003 and 00009 are in one folder only
-    assert s["successes"] == [2, 3]
+    assert s["paired"] == 4  # 00000-00002 and 00004; 00003 and 00009 are in one folder only
     assert s["won_by_a"] == ["single/00001"] and s["won_by_b"] == ["single/00002", "single/00004"]
-    assert s["failures"][0] == {"dropped": 1, "ran past 600 s": 1}
-    assert s["failures"][1] == {"contact_before_closing": 1}
-    assert c["scenes"] == 2 and c["won_by_a"] == [] and c["won_by_b"] == ["clutter/0001"]
-    assert c["a"]["grasps"] == [4, 7] and c["b"]["grasps"] == [6, 7]
-    assert c["a"]["cleared"] == [4, 6] and c["a"]["completed"] == 1 and c["b"]["completed"] == 2
-    assert c["a"]["failures"] == {"empty_grasp": 3}
+    assert (s["a"]["success"]["successes"], s["a"]["success"]["trials"], s["a"]["errors"]) == (2, 3, 1)
+    assert (s["b"]["success"]["successes"], s["b"]["success"]["trials"], s["b"]["errors"]) == (3, 4, 0)
+    assert s["a"]["reasons"] == {"failure: dropped": 1, "error: ran past 600 s": 1}
+    assert s["b"]["reasons"] == {"failure: contact_before_closing": 1}
+    assert c["paired"] == 2 and c["won_by_a"] == [] and c["won_by_b"] == ["clutter/0001"]
+    assert [c[x]["grasp_success"]["successes"] for x in "ab"] == [4, 6]
+    assert [c[x]["grasp_success"]["trials"] for x in "ab"] == [7, 7]
+    assert [c[x]["completion"]["successes"] for x in "ab"] == [1, 2]
+    assert c["a"]["percent_cleared"] == 4 / 6 and c["a"]["attempt_reasons"] == {"success": 4, "empty_grasp": 3}
 
 
 def test_a_folder_without_trials_is_named(tmp_path):

@@ -239,6 +239,11 @@ def print_summary(summary: dict) -> None:
             f"cleared {c['percent_cleared']:.1%}, "
             f"{c['left_workspace']} object(s) left the workspace, errors {c['errors']}"
         )
+        enders = sorted(
+            ((v["ended_scenes"], k) for k, v in c.get("per_object", {}).items() if v["ended_scenes"]), reverse=True
+        )
+        if enders:
+            print("         scenes ended by: " + ", ".join(f"{k} {n}" for n, k in enders[:5]))
     if "ap" in summary:
         a = summary["ap"]
         print(

@@ -179,6 +179,34 @@ def run_trial(ctx: dict, spec: dict) -> dict:
     }
 
 
+def per_object(judged: list[dict]) -> dict:
+    """Each object's attempts: grasp success over them, their failure reasons, and the scenes it
+    ended (the scene rule replayed on the recorded attempts). Attempts that tried no object are
+    not in it (`attempt_reasons` counts them)."""
+    attempts = defaultdict(list)
+    ended = defaultdict(int)
+    for r in judged:
+        tally = Tally(r["n_objects"])
+        for a in r["attempts"]:
+            tally = after_attempt(tally, a.get("object"), a["outcome"] == "success")
+            if a.get("object") is not None:
+                attempts[a["object"]].append(a)
+        for name, n in tally.failures.items():
+            ended[name] += n >= MAX_FAILURES_PER_OBJECT
+    out = {}
+    for name, tried in sorted(attempts.items()):
+        reasons = defaultdict(int)
+        for a in tried:
+            if a["outcome"] != "success":
+                reasons[a["reason"]] += 1
+        out[name] = {
+            **Rate(sum(a["outcome"] == "success" for a in tried), len(tried)).to_dict(),
+            "ended_scenes": ended[name],
+            "reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
+        }
+    return out
+
+
 def summarize(records: list[dict]) -> dict:
     judged = [r for r in records if r["outcome"] in ("success", "failure")]
     attempts = [a for r in judged for a in r["attempts"]]
@@ -220,6 +248,7 @@ def summarize(records: list[dict]) -> dict:
         "touched": touched_counts(attempts),
         "closed_on": closed_on_counts(attempts),
         "unseen_contacts": unseen_contacts(attempts),
+        "per_object": per_object(judged),
         "scenes": [
             {
                 "key": r["key"],

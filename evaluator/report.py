@@ -356,6 +356,15 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
                     for r in c["scenes"]
                 ],
             )
+        if c.get("per_object"):  # (summaries written before it was counted have none)
+            doc.figure(plot_per_object(c["per_object"], "clutter grasp success per object"), "Grasp success per object")
+            doc.table(
+                ["object", "grasp success", "scenes it ended", "failed attempts"],
+                [
+                    [k, _rate(v), v["ended_scenes"], ", ".join(f"{r} {n}" for r, n in v["reasons"].items())]
+                    for k, v in sorted(c["per_object"].items(), key=lambda kv: (-kv[1]["ended_scenes"], kv[1]["rate"]))
+                ],
+            )
         if c["left_workspace_by_object"]:
             doc.table(
                 ["object", "times it left the workspace"], [[k, v] for k, v in c["left_workspace_by_object"].items()]

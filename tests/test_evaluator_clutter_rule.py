@@ -54,3 +54,63 @@ def test_the_tally_is_not_changed_in_place():
     after_attempt(t, "a", False)
     after_leaving(t, ["b"])
     assert t == Tally(2) and t.failures == {}
+
+
+def test_the_summary_counts_each_objects_attempts_and_the_scenes_it_ended(tmp_path):
+    """Per object: grasp success over its attempts, its failure reasons, and the scenes it ended (the
+    rule replayed); an attempt that tried no object is counted apart, and an error scene not at all.
+    The report and the summary file carry the same table."""
+    from evaluator import clutter
+    from evaluator.__main__ import finish
+    from evaluator.results import ResultsStore, error_record
+
+    def attempt(obj, won, reason="dropped"):
+        return {"object": obj, "outcome": "success" if won else "failure", "reason": "success" if won else reason}
+
+    def scene(i, attempts, outcome, removed):
+        return {
+            "task": "clutter",
+            "key": f"clutter/{i:04d}",
+            "objects": ["mug", "box"],
+            "n_objects": 2,
+            "outcome": outcome,
+            "reason": "?",
+            "attempts": attempts,
+            "removed": removed,
+            "remaining": [],
+        }
+
+    store = ResultsStore(tmp_path)
+    # scene 0: the mug fails three times (two drops, one contact) and ends it; the box was lifted
+    store.append(
+        scene(
+            0,
+            [
+                attempt("box", True),
+                attempt("mug", False),
+                attempt(None, False, "no_grasp_detected"),
+                attempt("mug", False, "contact_before_closing"),
+                attempt("mug", False),
+            ],
+            "failure",
+            1,
+        )
+    )
+    # scene 1: two failures on the mug do not end it
+    store.append(
+        scene(
+            1, [attempt("mug", False), attempt("mug", False), attempt("mug", True), attempt("box", True)], "success", 2
+        )
+    )
+    store.append({**scene(2, [attempt("mug", False)] * 3, "failure", 0), **error_record("timeout", "ran past 600 s")})
+    summary = finish(store, {"url": "http://example"}, seed=0)
+    c = summary["clutter"]
+    assert c["per_object"] == clutter.summarize(store.records("clutter"))["per_object"]
+    mug, box = c["per_object"]["mug"], c["per_object"]["box"]
+    assert (mug["successes"], mug["trials"], mug["ended_scenes"]) == (1, 6, 1)
+    assert mug["reasons"] == {"dropped": 4, "contact_before_closing": 1}
+    assert (box["successes"], box["trials"], box["ended_scenes"], box["reasons"]) == (2, 2, 0, {})
+    assert set(c["per_object"]) == {"mug", "box"}  # the attempt on no object is not an object's
+    assert c["attempt_reasons"]["no_grasp_detected"] == 1
+    page = (tmp_path / "report.md").read_text()
+    assert "Grasp success per object" in page and "dropped 4, contact_before_closing 1" in page

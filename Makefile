@@ -32,7 +32,10 @@ OBJECTS ?= random_urdfs:150+household:150
 SCENES ?= 200
 GROWN_OBJECTS ?= random_urdfs:150+household:350
 GROWN_SCENES ?= 600
-TRAIN_MINUTES ?= 45  # the shipped checkpoint's run (985116ef, from 81e47603)
+# The shipped checkpoint's run (c9c7d11f, from 985116ef). Each round starts from the shipped weights;
+# a further round takes another TRAIN_SEED (its own sample order and output folder).
+TRAIN_MINUTES ?= 45
+TRAIN_SEED ?= 5
 HELDOUT_DATA ?= datasets/heldout_v5
 BUILD := OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0
 dataset: setup
@@ -43,9 +46,9 @@ dataset: setup
 
 # Fine-tunes the previous checkpoint on objects and scenes, with 1-2 fused views per cloud (the evaluator posts one).
 train: setup-dev
-	OMP_NUM_THREADS=1 $(VENV)/bin/torchrun --standalone --nproc_per_node 2 -m model.train --data $(DATA) --out runs/mixed \
+	OMP_NUM_THREADS=1 $(VENV)/bin/torchrun --standalone --nproc_per_node 2 -m model.train --data $(DATA) --out runs/mixed_seed$(TRAIN_SEED) \
 		--init model/checkpoints/default --max-minutes $(TRAIN_MINUTES) --epochs 10000 --samples-per-epoch 512 --batch-size 8 \
-		--lr 2e-4 --views 2 --min-views 1 --val-max 40 --threads 1 --seed 4
+		--lr 2e-4 --views 2 --min-views 1 --val-max 40 --threads 1 --seed $(TRAIN_SEED)
 
 # The card's AP tables: validation objects and scenes, then the public held-out set.
 evaluate: setup-dev

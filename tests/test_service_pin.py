@@ -4,8 +4,8 @@ after rounding, across refactorings of the service and the Detector.
 The hashes were computed with the code of 2026-12-16 (before the service and Detector were
 restructured for issues 11 and 14) and recomputed, unchanged code, for the shipped checkpoints
 d2f2f3b8 (the fine-tune on household shapes and clutter scenes), 81e47603 (its fine-tune on
-mixed_v6 with 1-2 views per cloud) and 985116ef (its fine-tune on mixed_v6 with version-2 scene
-labels). They move, on purpose, only when
+mixed_v6 with 1-2 views per cloud), 985116ef (its fine-tune on mixed_v6 with version-2 scene
+labels) and c9c7d11f (a second such round, another seed). They move, on purpose, only when
 the model changes (retraining, a new shipped checkpoint) or when the clouds change (the box scene
 in conftest, other world changes); then recompute them with `PIN_PRINT=1 pytest -s` on this file
 and say why in the commit. Any other change that moves them changed the results.
@@ -45,11 +45,11 @@ CASES = [
 ]
 
 PINS = {
-    "default": "e0a2f2610faadc26fdac435524018f172f1008a22905d784d6c105c321ed3cfd",
-    "collision": "4f5c3b57977b1bf05cc13beb426f5da4ed02558042a62d11d2aa0c412bffc088",
-    "crop": "428314ec0afb55b05e657bafcf5a9193381073296932db79af0bfa9575511e6a",
-    "max_opening": "2bc4772957e97ce11fb43d289e9f4db8676f25c9fc9ae4a943af956d4690402d",
-    "everything": "bafa4e73277fd661622721f4f3c6fbb303b3eed46d8eed0a1febfdc121097f99",
+    "default": "73b1c1db2e4a83a02528fd0eea662ff15da192e9e53a63a0a0bfe16642a769e1",
+    "collision": "a1b2b551c86dbe538e916ba0bbc04ec5bc2e147d68b32c1b57a5968d8c27619e",
+    "crop": "fdf364ddeebfc52abd666bd9472e9c2a9cbd26b8296df273e6dd881780feda43",
+    "max_opening": "a0fe1897884298bf80e6a2494d112c13ea60286b2e1c12c6b5733ffb19c2a667",
+    "everything": "f0c5e84547a6391ec258307871954645fbef0dd4d265ce80194ba9244857c51a",
 }
 
 

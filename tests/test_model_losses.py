@@ -59,4 +59,4 @@ def test_focal_loss_gradient_finite_without_positives():
     logits = torch.zeros(2, 4, requires_grad=True)
     loss = focal_loss(logits, torch.zeros(2, 4, dtype=torch.bool))
     loss.backward()
-    assert float(loss) > 0 and torch.isfinite(logits.grad).all()
+    assert float(loss.detach()) > 0 and torch.isfinite(logits.grad).all()

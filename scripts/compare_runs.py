@@ -8,6 +8,12 @@ Trials pair by key (single/00042, clutter/0007): the same key is the same seeded
 lost trial is the change, not a different draw. Only keys both folders hold count. The rates are the
 tasks' own summaries (evaluator.single/clutter.summarize, as in summary.json: errors are left out of
 the denominator) of those paired trials.
+
+    python scripts/compare_runs.py s11/A s11/B --pair s12/A s12/B --pair s13/A s13/B
+
+pools more pairs (the same two checkpoints on other seeds, say) into one comparison: each pair is
+paired on its own, and its keys are numbered by pair (0:clutter/0007, 1:clutter/0007) since the same
+key under another seed is another trial.
 """
 
 from __future__ import annotations
@@ -23,10 +29,20 @@ from evaluator import clutter, single  # noqa: E402
 from evaluator.results import ResultsStore  # noqa: E402
 
 
-def records(folder: Path, task: str) -> dict[str, dict]:
+def records(folder: Path, task: str, prefix: str = "") -> dict[str, dict]:
     if not (folder / "trials.jsonl").is_file():
         raise SystemExit(f"error: {folder}: no trials.jsonl (not a results folder)")
-    return {r["key"]: r for r in ResultsStore(folder).records(task)}
+    return {prefix + r["key"]: r for r in ResultsStore(folder).records(task)}
+
+
+def pooled(pairs: list[tuple[Path, Path]], task: str) -> tuple[dict[str, dict], dict[str, dict]]:
+    """Both sides' records over every pair, keys numbered by pair when there is more than one."""
+    a, b = {}, {}
+    for i, (folder_a, folder_b) in enumerate(pairs):
+        prefix = f"{i}:" if len(pairs) > 1 else ""
+        a.update(records(folder_a, task, prefix))
+        b.update(records(folder_b, task, prefix))
+    return a, b
 
 
 def compare(a: dict[str, dict], b: dict[str, dict], summarize) -> dict:
@@ -53,11 +69,20 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("a", type=Path, help="a results folder (--out of python -m evaluator)")
     ap.add_argument("b", type=Path, help="the folder to compare it with")
+    ap.add_argument(
+        "--pair",
+        nargs=2,
+        type=Path,
+        action="append",
+        default=[],
+        metavar=("A2", "B2"),
+        help="another pair of folders pooled with the first (repeatable)",
+    )
     ap.add_argument("--json", action="store_true", help="print the comparison as JSON")
     args = ap.parse_args(argv)
+    pairs = [(args.a, args.b), *map(tuple, args.pair)]
     out = {
-        name: compare(records(args.a, name), records(args.b, name), task.summarize)
-        for name, task in (("single", single), ("clutter", clutter))
+        name: compare(*pooled(pairs, name), task.summarize) for name, task in (("single", single), ("clutter", clutter))
     }
     s, c = out["single"], out["clutter"]
     if args.json:

@@ -78,6 +78,27 @@ def test_trials_pair_by_key_and_each_side_names_what_it_won(tmp_path):
     assert c["a"]["percent_cleared"] == 4 / 6 and c["a"]["attempt_reasons"] == {"success": 4, "empty_grasp": 3}
 
 
+def test_pairs_pool_with_keys_numbered_by_pair(tmp_path):
+    """The same key in two pairs (another seed) is two trials: both count, each won under its pair's number."""
+    stores = {name: ResultsStore(tmp_path / name) for name in ("a0", "b0", "a1", "b1")}
+    stores["a0"].append(scene(0, [True, True, True]))
+    stores["b0"].append(scene(0, [False, False, False]))
+    stores["a1"].append(scene(0, [False, False, False]))
+    stores["b1"].append(scene(0, [True, True, True]))
+    stores["b1"].append(scene(1, [True, True, True]))  # in one folder of its pair only: not counted
+    res = subprocess.run(
+        [sys.executable, str(REPO / "scripts" / "compare_runs.py"), str(tmp_path / "a0"), str(tmp_path / "b0")]
+        + ["--pair", str(tmp_path / "a1"), str(tmp_path / "b1"), "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    c = json.loads(res.stdout)["clutter"]
+    assert c["paired"] == 2 and c["won_by_a"] == ["0:clutter/0000"] and c["won_by_b"] == ["1:clutter/0000"]
+    assert [c[x]["grasp_success"]["successes"] for x in "ab"] == [3, 3]
+    assert [c[x]["grasp_success"]["trials"] for x in "ab"] == [6, 6]
+
+
 def test_a_folder_without_trials_is_named(tmp_path):
     (tmp_path / "empty").mkdir()
     res = subprocess.run(

@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from evaluator import clutter, single  # noqa: E402
 from evaluator.results import ResultsStore  # noqa: E402
+from model.metrics import Rate  # noqa: E402
 
 
 def records(folder: Path, task: str, prefix: str = "") -> dict[str, dict]:
@@ -62,7 +63,7 @@ def compare(a: dict[str, dict], b: dict[str, dict], summarize) -> dict:
 
 
 def rate(r: dict) -> str:
-    return f"{r['successes']}/{r['trials']} = {100 * r['rate']:.1f}%" if r["trials"] else "-"
+    return str(Rate(r["successes"], r["trials"])) if r["trials"] else "-"
 
 
 def main(argv=None) -> int:

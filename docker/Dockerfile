@@ -45,7 +45,7 @@ RUN set -eu; \
     find "$t/bin" -type f ! -name torch_shm_manager -delete
 # The dependencies of `.[service]` from pyproject.toml alone (empty stand-ins for the packages),
 # so that this layer, too, is rebuilt only when pyproject.toml changes, not with every edit.
-COPY pyproject.toml README.md /src/
+COPY pyproject.toml README.md LICENSE /src/
 RUN mkdir -p /src/model /src/service /src/evaluator \
  && touch /src/model/__init__.py /src/service/__init__.py /src/evaluator/__init__.py \
  && pip install --find-links /tmp/wheels "/src[service]" \
@@ -56,7 +56,7 @@ RUN mkdir -p /src/model /src/service /src/evaluator \
 FROM base AS wheel
 # The project as a wheel; the shipped checkpoint is package data in it
 # (pyproject: [tool.setuptools.package-data] model = ["checkpoints/**/*"]).
-COPY pyproject.toml README.md /src/
+COPY pyproject.toml README.md LICENSE /src/
 COPY model/ /src/model/
 COPY service/ /src/service/
 COPY evaluator/ /src/evaluator/

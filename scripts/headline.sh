@@ -6,6 +6,9 @@
 # The paper's protocol is 3,000 single-object attempts and 50+ clutter scenes; the defaults are
 # smaller so that a run fits an afternoon on 2 cores. Rerunning resumes every folder.
 #   TRIALS=3000 SCENES=50 bash scripts/headline.sh
+# TASKS picks single, clutter or both; choosing between checkpoints on more clutter scenes than the
+# headline's (README "Headline figures"), e.g. for SEED in 11 12 13:
+#   TASKS=clutter SETS=val SCENES=50 SEED=$SEED OUT=runs/cand/seed$SEED CHECKPOINT=DIR bash scripts/headline.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -17,6 +20,7 @@ HELDOUT_TRIALS=${HELDOUT_TRIALS:-70}
 SCENES=${SCENES:-10}
 WORKERS=${WORKERS:-2}
 SETS=${SETS:-"val heldout household"}
+TASKS=${TASKS:-"single clutter"}
 mkdir -p "$OUT"
 
 PORT=$("$PY" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
@@ -36,8 +40,15 @@ for set in $SETS; do
   esac
   dir="$OUT/$set"
   common=(--url "$URL" --out "$dir" --seed "$SEED" --workers "$WORKERS" "${objects[@]}")
-  "$PY" -m evaluator single "${common[@]}" --wait-ready 180 --trials "$trials" >"$dir.log"
-  "$PY" -m evaluator clutter "${common[@]}" --scenes "$SCENES" >>"$dir.log"
+  : >"$dir.log"
+  for task in $TASKS; do
+    case $task in
+      single) count=(--trials "$trials") ;;
+      clutter) count=(--scenes "$SCENES") ;;
+      *) echo "unknown task $task (single, clutter)" >&2; exit 2 ;;
+    esac
+    "$PY" -m evaluator "$task" "${common[@]}" --wait-ready 180 "${count[@]}" >>"$dir.log"
+  done
   echo "== $set: $dir/report.html =="
   "$PY" -m evaluator report --out "$dir"
 done

@@ -25,17 +25,18 @@ $(VENV)/.stamp-%: pyproject.toml
 # The dataset and the model (README "Rebuilding"); every one of them resumes when rerun.
 # The training set of the shipped checkpoint, built in two steps into one folder: 150 random_urdfs + 150
 # generated household shapes (each split 4:1), labeller v5 (physics-judged), 200 clutter scenes of them in
-# the tray (what was datasets/mixed_v5); then grown to 350 household shapes and 600 scenes. A scene draws
-# from the objects built so far, so one step with the final counts would give other scenes.
-DATA ?= datasets/mixed_v6
+# the tray (what was datasets/mixed_v5); then grown to 350 household shapes and 1,000 scenes. A scene draws
+# from the objects built so far, so one step with the final counts would give other scenes. (mixed_v6, the
+# training set of earlier checkpoints, is the same with GROWN_SCENES=600: its 600 scenes are v7's first.)
+DATA ?= datasets/mixed_v7
 OBJECTS ?= random_urdfs:150+household:150
 SCENES ?= 200
 GROWN_OBJECTS ?= random_urdfs:150+household:350
-GROWN_SCENES ?= 600
-# The shipped checkpoint's run (c9c7d11f, from 985116ef). Each round starts from the shipped weights;
+GROWN_SCENES ?= 1000
+# The shipped checkpoint's run (5dbfd450, from c9c7d11f). Each round starts from the shipped weights;
 # a further round takes another TRAIN_SEED (its own sample order and output folder).
 TRAIN_MINUTES ?= 45
-TRAIN_SEED ?= 5
+TRAIN_SEED ?= 6
 HELDOUT_DATA ?= datasets/heldout_v5
 BUILD := OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0
 dataset: setup

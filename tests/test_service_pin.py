@@ -5,7 +5,8 @@ The hashes were computed with the code of 2026-12-16 (before the service and Det
 restructured for issues 11 and 14) and recomputed, unchanged code, for the shipped checkpoints
 d2f2f3b8 (the fine-tune on household shapes and clutter scenes), 81e47603 (its fine-tune on
 mixed_v6 with 1-2 views per cloud), 985116ef (its fine-tune on mixed_v6 with version-2 scene
-labels) and c9c7d11f (a second such round, another seed). They move, on purpose, only when
+labels), c9c7d11f (a second such round, another seed) and 5dbfd450 (a third, on mixed_v7's 1,000
+scenes). They move, on purpose, only when
 the model changes (retraining, a new shipped checkpoint) or when the clouds change (the box scene
 in conftest, other world changes); then recompute them with `PIN_PRINT=1 pytest -s` on this file
 and say why in the commit. Any other change that moves them changed the results.
@@ -45,11 +46,11 @@ CASES = [
 ]
 
 PINS = {
-    "default": "73b1c1db2e4a83a02528fd0eea662ff15da192e9e53a63a0a0bfe16642a769e1",
-    "collision": "a1b2b551c86dbe538e916ba0bbc04ec5bc2e147d68b32c1b57a5968d8c27619e",
-    "crop": "fdf364ddeebfc52abd666bd9472e9c2a9cbd26b8296df273e6dd881780feda43",
-    "max_opening": "a0fe1897884298bf80e6a2494d112c13ea60286b2e1c12c6b5733ffb19c2a667",
-    "everything": "f0c5e84547a6391ec258307871954645fbef0dd4d265ce80194ba9244857c51a",
+    "default": "fae5d586fd0cf22396b0e580f915378d07b321937088f23243256b51740df79c",
+    "collision": "fc271ea40eed40e0a07252bcbc2766789c739f64c03847b0d4075705fa010885",
+    "crop": "550c7b50dc25123a83b07dfa42bf9e55e242f78dcd410b71ac3a4d33f4230819",
+    "max_opening": "7af714a8e95f4d8253e7b425a1d6b33a6ccd4614e7e3adfe45a51e1d3f114e32",
+    "everything": "1664f809a593f45554f3f3ea9900168a4877a14dc75b52a341ab95c27c20d380",
 }
 
 

@@ -17,7 +17,10 @@ from evaluator.world import objects
 from model.seeding import derive_seed as trial_seed
 
 KNOWN = "008"  # a random_urdfs validation object of about 10 cm
-TRIALS = 3
+# 10 trials, at least 7 lifted: a bar that a checkpoint which stopped lifting fails, and that one seeded
+# unlucky pose does not decide (5dbfd450 lifted 1 of the first 3 and 8 of these 10; 15 of 15 in the headline run)
+TRIALS = 10
+MIN_SUCCESSES = 7
 
 
 def test_shipped_checkpoint_grasps_a_known_object_in_the_simulator(live_server, tmp_path):
@@ -34,5 +37,5 @@ def test_shipped_checkpoint_grasps_a_known_object_in_the_simulator(live_server, 
         ctx["client"].close()
     assert all(r["n_grasps"] > 0 and r["n_feasible"] > 0 for r in results), [r["reason"] for r in results]
     successes = [r for r in results if r["outcome"] == "success"]
-    assert len(successes) >= 2, [r["reason"] for r in results]
+    assert len(successes) >= MIN_SUCCESSES, [r["reason"] for r in results]
     assert all(r["lift_height"] >= 0.075 for r in successes)  # the sim gripper's bar: half its 15 cm lift

@@ -136,16 +136,17 @@ def test_workspace_crop(http):
 
 
 def test_collision_check_drops_exactly_the_colliding_grasps(http):
-    # 40, not fewer: a good model's first twenty grasps or so are all free, and the test needs some to hit.
-    top_k = 40
-    checked = as_grasps(detect(http, top_k=top_k, collision_check=True))
     # Detector walks the NMS-ranked grasps and keeps the first top_k whose gripper holds no point.
     candidates = as_grasps(detect(http, top_k=100))
     collides = gripper_collides(CLOUD, candidates, DEFAULT_GRIPPER)
-    assert collides[: np.flatnonzero(~collides)[top_k - 1]].any(), (
-        "the scene should make some candidates hit the table or the box"
-    )
-    expected = candidates[np.flatnonzero(~collides)[:top_k]]
+    assert collides.any(), "the scene should make some of the 100 best candidates hit the table or the box"
+    # top_k reaches past the first colliding candidate (how far down it ranks depends on the model), so the
+    # walk must skip it
+    free = np.flatnonzero(~collides)
+    top_k = int((free < np.flatnonzero(collides)[0]).sum()) + 5
+    assert len(free) >= top_k, "too few free candidates among the 100 best"
+    checked = as_grasps(detect(http, top_k=top_k, collision_check=True))
+    expected = candidates[free[:top_k]]
     assert len(checked) == top_k
     np.testing.assert_allclose(checked.position, expected.position, atol=1e-9)
     assert not gripper_collides(CLOUD, checked, DEFAULT_GRIPPER).any()

@@ -17,8 +17,8 @@ from evaluator.world import objects
 from model.seeding import derive_seed as trial_seed
 
 KNOWN = "008"  # a random_urdfs validation object of about 10 cm
-# 10 trials, at least 7 lifted: a bar that a checkpoint which stopped lifting fails, and that one seeded
-# unlucky pose does not decide (5dbfd450 lifted 1 of the first 3 and 8 of these 10; 15 of 15 in the headline run)
+# 10 trials, at least 7 lifted: a checkpoint that stopped lifting fails it, and one unlucky seeded pose
+# does not decide it (as one did with 3 trials and a bar of 2)
 TRIALS = 10
 MIN_SUCCESSES = 7
 

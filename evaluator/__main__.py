@@ -60,7 +60,7 @@ def _common(p: argparse.ArgumentParser) -> None:
         "--objects",
         type=Path,
         default=None,
-        help="folder of URDF/OBJ/STL objects, or a named set: heldout, household[:COUNT[:SEED]] (its val "
+        help="folder of URDF/OBJ/STL objects, or a named set: heldout, household[:COUNT[:SEED[:FAMILY,...]]] (its val "
         "part) (default: the random_urdfs validation split)",
     )
     p.add_argument(

@@ -44,6 +44,25 @@ def test_sizes_fit_the_hand_and_masses_come_from_realistic_densities():
     assert can.volume == pytest.approx(np.pi * r**2 * h, rel=0.03)
 
 
+def test_a_named_family_set_is_its_own_and_leaves_the_default_set_as_it_was(tmp_path, monkeypatch):
+    monkeypatch.setenv("GDN_WORLD_CACHE", str(tmp_path))
+    default = shapes.household_objects(3, seed=0)
+    tins = shapes.household_objects(6, seed=0, families=("tin",))
+    assert [s.name for s in tins] == [f"household-0-{i:05d}-tin" for i in range(6)]
+    assert shapes.household_objects(3, seed=0) == default  # its own folder and index: the default set is untouched
+    assert all(Path(s.mesh_path).parent != Path(default[0].mesh_path).parent for s in tins)
+    assert "tin" not in shapes.FAMILIES  # drawn by name only, so object i of the default rotation never changes
+    for i in range(12):
+        tin = shapes.make_shape(0, i, "tin")
+        height, narrow, wide = np.sort(tin.parts[0].extents)  # axis-aligned: the section is along x, y
+        assert height == pytest.approx(tin.parts[0].extents[2]) and height <= narrow <= shapes.MAX_GRASP_WIDTH
+        assert narrow <= wide <= 0.13 and shapes.MASS_RANGE[0] <= tin.mass <= shapes.MASS_RANGE[1]
+    mixed = shapes.household_objects(4, seed=1, families=("tin", "cone"))
+    assert [s.name.split("-")[-1] for s in mixed] == ["tin", "cone", "tin", "cone"]
+    with pytest.raises(ValueError, match="unknown shape families \\['teapot'\\]"):
+        shapes.household_objects(2, families=("teapot",))
+
+
 @pytest.mark.parametrize("family", ["cup", "bowl", "ring"])
 def test_concave_shapes_load_as_their_convex_pieces_with_the_cavity_open(family, tmp_path, monkeypatch):
     monkeypatch.setenv("GDN_WORLD_CACHE", str(tmp_path))
@@ -69,6 +88,13 @@ def test_household_source_splits_by_name_stably():
     assert set(small["val"]) == set(split["val"]) & set(small_specs)  # growing the count keeps each split
     with pytest.raises(ValueError, match="household:x"):
         sources.select("household:x")
+    tins, tin_split = sources.select("household:10:0:tin")
+    assert all(n.endswith("-tin") for n in tins) and set(tin_split["train"]) | set(tin_split["val"]) == set(tins)
+    assert not set(tins) & set(specs)  # joinable with the default set: household:26+household:10:0:tin
+    with pytest.raises(ValueError, match="household:4:0:teapot.*unknown shape families"):
+        sources.select("household:4:0:teapot")
+    with pytest.raises(ValueError, match="FAMILY"):
+        sources.select("household:4:0:tin:1")
 
 
 def test_random_urdfs_count_takes_the_first_names_with_their_committed_split():

@@ -361,7 +361,7 @@ def parse_args(argv=None):
     ap.add_argument(
         "--objects",
         default="random_urdfs",
-        help="random_urdfs (default), household[:COUNT[:SEED]], heldout (val only), a folder of "
+        help="random_urdfs (default), household[:COUNT[:SEED[:FAMILY,...]]], heldout (val only), a folder of "
         "URDF/OBJ/STL files, or several joined by + (evaluator/world/sources.py)",
     )
     ap.add_argument("--scale", type=float, default=None, help="metres per mesh unit for bare OBJ/STL files")

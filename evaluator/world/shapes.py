@@ -9,6 +9,11 @@ boxes, standing cylinders (cans), lying cylinders (rollers), spheres, ellipsoids
 rings, thin rods, flat objects (plates, cards, discs), cups (some with a handle), bowls, and
 composites of two or three primitives (bottles, mallets, stacked blocks).
 
+Families added since (`EXTRA_FAMILIES`) are not in that rotation, so that object i of a seed stays
+the shape it always was; a set of them is asked for by name (`household_objects(families=...)`,
+`--objects household:COUNT:SEED:tin`): tins, squat cylinders wider than tall with a round or oval
+section (food tins, jars, pucks), a shape between the tall cans and the thin flat discs.
+
 Every shape is built from convex pieces directly: a ring is 16 tube segments, a cup is a base and
 16 wall segments, a bowl the same with slanted walls. Neighbouring pieces overlap a little and
 never share a vertex, so `objects.load_object` finds each piece as one convex component and needs
@@ -51,6 +56,8 @@ FAMILIES = (
     "bowl",
     "composite",
 )
+EXTRA_FAMILIES = ("tin",)
+ALL_FAMILIES = FAMILIES + EXTRA_FAMILIES
 MAX_GRASP_WIDTH = 0.085  # m: the smallest extent of every shape; the hand opens 98.6 mm
 MAX_EXTENT = 0.20  # m: nothing longer (a long rod, a plate)
 MASS_RANGE = (0.01, 0.40)  # kg: a pencil to a full can of soup
@@ -71,6 +78,7 @@ DENSITY = {
     "cup": (900, 2300),  # plastic .. ceramic walls
     "bowl": (900, 2300),
     "composite": (300, 1000),
+    "tin": (250, 1100),  # tape without a core, pucks .. full food tins
 }
 
 
@@ -103,8 +111,10 @@ def _circle(radius: float, n: int = 24, z: float = 0.0) -> np.ndarray:
     return np.stack([radius * np.cos(a), radius * np.sin(a), np.full(n, z)], 1)
 
 
-def _cylinder(radius: float, height: float, z0: float = 0.0) -> trimesh.Trimesh:
-    return _convex(np.concatenate([_circle(radius, 32, z0), _circle(radius, 32, z0 + height)]))
+def _cylinder(radius: float, height: float, z0: float = 0.0, aspect: float = 1.0) -> trimesh.Trimesh:
+    """A cylinder along z; `aspect` < 1 squeezes its section along y into an ellipse."""
+    section = [_circle(radius, 32, z) * [1.0, aspect, 1.0] for z in (z0, z0 + height)]
+    return _convex(np.concatenate(section))
 
 
 def _arc_sector(r_in: tuple, r_out: tuple, z: tuple, a0: float, a1: float, n: int = 4) -> trimesh.Trimesh:
@@ -195,7 +205,11 @@ def _family_parts(family: str, rng: np.random.Generator) -> list[trimesh.Trimesh
         return parts + [_cylinder(r_bottom - wall + OVERLAP, u(0.004, 0.008))]
     if family == "composite":
         return _composite(rng)
-    raise ValueError(f"unknown shape family {family!r}; one of {FAMILIES}")
+    if family == "tin":  # squat: no taller than its narrow width, which the hand spans from above
+        narrow = u(0.05, MAX_GRASP_WIDTH)
+        wide = narrow if rng.uniform() < 0.5 else min(narrow * u(1.1, 1.6), 0.13)
+        return [_cylinder(wide / 2, u(0.025, min(0.075, narrow)), aspect=narrow / wide)]
+    raise ValueError(f"unknown shape family {family!r}; one of {ALL_FAMILIES}")
 
 
 def _composite(rng: np.random.Generator) -> list[trimesh.Trimesh]:
@@ -249,7 +263,9 @@ def union_volume(parts, n: int = 40000) -> float:
 def make_shape(seed: int, index: int, family: str | None = None) -> Shape:
     """Shape `index` of the household set of `seed` (its family: FAMILIES[index % 13] unless given)."""
     family = family or FAMILIES[index % len(FAMILIES)]
-    rng = np.random.default_rng([seed, index, FAMILIES.index(family)])
+    if family not in ALL_FAMILIES:
+        raise ValueError(f"unknown shape family {family!r}; one of {ALL_FAMILIES}")
+    rng = np.random.default_rng([seed, index, ALL_FAMILIES.index(family)])
     for _ in range(100):  # redraw until size and mass are a household object's
         parts = _family_parts(family, rng)
         density = rng.uniform(*DENSITY[family])
@@ -261,8 +277,9 @@ def make_shape(seed: int, index: int, family: str | None = None) -> Shape:
     raise RuntimeError(f"no {family} within the size and mass limits after 100 draws (seed {seed}, index {index})")
 
 
-def household_dir(seed: int) -> Path:
-    return cache_dir() / "household" / f"v{SHAPES_VERSION}-seed{seed}"
+def household_dir(seed: int, families: tuple[str, ...] | None = None) -> Path:
+    named = f"-{'-'.join(families)}" if families else ""  # a set of named families has its own index
+    return cache_dir() / "household" / f"v{SHAPES_VERSION}-seed{seed}{named}"
 
 
 def obj_text(parts) -> str:
@@ -289,15 +306,21 @@ def urdf_text(name: str, mesh_file: str, mass: float) -> str:
     )
 
 
-def household_objects(count: int, seed: int = 0) -> list[ObjectSpec]:
-    """The first `count` household shapes of `seed` as ObjectSpecs (scale 1: the OBJs are in metres).
+def household_objects(count: int, seed: int = 0, families: tuple[str, ...] | None = None) -> list[ObjectSpec]:
+    """The first `count` household shapes of `seed` as ObjectSpecs (scale 1: the OBJs are in metres):
+    of FAMILIES in turn, or of the named `families` in turn (shape i of family f is
+    make_shape(seed, i, f), named by it, so it is not one of the default set's).
 
-    Each is written once as NAME.obj + NAME.urdf under household_dir(seed), and listed in the
-    folder's index.json (name, file, mass), so a later call only reads what is there (an entry
+    Each is written once as NAME.obj + NAME.urdf under household_dir(seed, families), and listed in
+    the folder's index.json (name, file, mass), so a later call only reads what is there (an entry
     whose files were deleted is made again)."""
     if count < 1:
         raise ValueError(f"household: the count must be positive, not {count}")
-    folder = household_dir(seed)
+    unknown = [f for f in families or () if f not in ALL_FAMILIES]
+    if unknown:
+        raise ValueError(f"household: unknown shape families {unknown}; known: {', '.join(ALL_FAMILIES)}")
+    families = tuple(families) if families else None
+    folder = household_dir(seed, families)
     index_file = folder / "index.json"
     index = json.loads(index_file.read_text()) if index_file.exists() else []
     changed = False
@@ -305,7 +328,7 @@ def household_objects(count: int, seed: int = 0) -> list[ObjectSpec]:
         obj = folder / index[i]["file"] if i < len(index) else None
         if obj is not None and obj.exists() and obj.with_suffix(".urdf").exists():
             continue
-        shape = make_shape(seed, i)
+        shape = make_shape(seed, i, families[i % len(families)] if families else None)
         obj = folder / f"{shape.name}.obj"
         write_text_atomic(obj, obj_text(shape.parts))
         write_text_atomic(obj.with_suffix(".urdf"), urdf_text(shape.name, obj.name, shape.mass))

@@ -7,9 +7,9 @@
 An `--objects` value is one source or several joined with "+":
 - `random_urdfs[:COUNT]`: PyBullet's 1,000 random_urdfs (or the first COUNT by name, 000 on), split
   by the committed split.json, so a larger COUNT keeps every object's split;
-- `household[:COUNT[:SEED]]`: COUNT (default 500) generated household shapes of SEED (default 0)
-  (evaluator.world.shapes); split 4:1 by a hash of each name, so a larger COUNT keeps every
-  object's split;
+- `household[:COUNT[:SEED[:FAMILY,...]]]`: COUNT (default 500) generated household shapes of SEED
+  (default 0) (evaluator.world.shapes), of every family in turn or of the named ones (`tin` is only
+  drawn by name); split 4:1 by a hash of each name, so a larger COUNT keeps every object's split;
 - `heldout`: the public held-out set below, all of it "val": never trained on, always reported;
 - anything else: a folder of URDF/OBJ/STL files (objects.folder_objects), split 4:1 (make_split).
 
@@ -104,12 +104,18 @@ def _household(text: str) -> tuple[dict, dict]:
     fields = text.split(":")[1:]
     try:
         count = int(fields[0]) if fields and fields[0] else HOUSEHOLD_COUNT
-        seed = int(fields[1]) if len(fields) > 1 else 0
-        if len(fields) > 2:
+        seed = int(fields[1]) if len(fields) > 1 and fields[1] else 0
+        families = tuple(fields[2].split(",")) if len(fields) > 2 else None
+        if len(fields) > 3 or (families is not None and not all(families)):
             raise ValueError
     except ValueError:
-        raise ValueError(f"--objects {text!r}: expected household[:COUNT[:SEED]] with integers") from None
-    specs = {s.name: s for s in shapes.household_objects(count, seed)}
+        raise ValueError(
+            f"--objects {text!r}: expected household[:COUNT[:SEED[:FAMILY,...]]] with integers and family names"
+        ) from None
+    try:
+        specs = {s.name: s for s in shapes.household_objects(count, seed, families)}
+    except ValueError as e:
+        raise ValueError(f"--objects {text!r}: {e}") from None
     val = [n for n in specs if int(hashlib.sha256(n.encode()).hexdigest(), 16) % 5 == 0]
     return specs, {"train": [n for n in specs if n not in set(val)], "val": val}
 

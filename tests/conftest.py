@@ -151,14 +151,19 @@ def box_scene(n: int = 2048, seed: int = 0) -> np.ndarray:
     return (np.round(cloud * 2**16) / 2**16).astype(np.float32)
 
 
+PLATE_THICKNESS = 0.0045  # m
+
+
 def plate_scene() -> np.ndarray:
-    """A 5 x 4.5 cm plate, 5 mm thick, on a 30 x 30 cm table: the shipped model centres the hand on it, where
-    the fingertips dip into the table, so the collision check leaves no grasp and the service backs off."""
+    """A 5 x 4.5 cm plate, 4.5 mm thick, on a 30 x 30 cm table: the shipped model centres the hand on it, where
+    the fingertips dip into the table, so the collision check leaves no grasp and the service backs off.
+    The thickness matters: at 5 mm f61451e9 finds grasps clear of the table (5dbfd450 did not), and at 4 mm
+    the cloud reads as planar (service.sanity), so a new checkpoint may need it retuned."""
     import numpy as np
 
-    rng = np.random.default_rng(0)
-    top = np.column_stack([rng.uniform(-0.025, 0.025, 1500), rng.uniform(-0.0225, 0.0225, 1500), np.full(1500, 0.005)])
-    side = np.column_stack([np.full(200, 0.025), rng.uniform(-0.0225, 0.0225, 200), rng.uniform(0, 0.005, 200)])
+    t, rng = PLATE_THICKNESS, np.random.default_rng(0)
+    top = np.column_stack([rng.uniform(-0.025, 0.025, 1500), rng.uniform(-0.0225, 0.0225, 1500), np.full(1500, t)])
+    side = np.column_stack([np.full(200, 0.025), rng.uniform(-0.0225, 0.0225, 200), rng.uniform(0, t, 200)])
     table = np.column_stack([rng.uniform(-0.15, 0.15, (1500, 2)), np.zeros(1500)])
     table = table[(np.abs(table[:, 0]) > 0.025) | (np.abs(table[:, 1]) > 0.0225)]
     return np.concatenate([top, side, table]).astype(np.float32)

@@ -23,25 +23,29 @@ $(VENV)/.stamp-%: pyproject.toml
 	touch $@
 
 # The dataset and the model (README "Rebuilding"); every one of them resumes when rerun.
-# The training set of the shipped checkpoint, built in two steps into one folder: 150 random_urdfs + 150
+# The training set of the shipped checkpoint, built in three steps into one folder: 150 random_urdfs + 150
 # generated household shapes (each split 4:1), labeller v5 (physics-judged), 200 clutter scenes of them in
-# the tray (what was datasets/mixed_v5); then grown to 350 household shapes and 1,000 scenes. A scene draws
-# from the objects built so far, so one step with the final counts would give other scenes. (mixed_v6, the
-# training set of earlier checkpoints, is the same with GROWN_SCENES=600: its 600 scenes are v7's first.)
-DATA ?= datasets/mixed_v7
+# the tray (what was datasets/mixed_v5); grown to 350 household shapes and 1,000 scenes; then 120 tins and
+# 1,400 scenes. A scene draws from the objects built so far, so fewer steps with the final counts would give
+# other scenes. (Earlier training sets: mixed_v7 stops after the second step, DATA=datasets/mixed_v7
+# TIN_SCENES=0; mixed_v6 after the second with GROWN_SCENES=600. Their scenes are v8's first.)
+DATA ?= datasets/mixed_v8
 OBJECTS ?= random_urdfs:150+household:150
 SCENES ?= 200
 GROWN_OBJECTS ?= random_urdfs:150+household:350
 GROWN_SCENES ?= 1000
-# The shipped checkpoint's run (5dbfd450, from c9c7d11f). Each round starts from the shipped weights;
+TIN_OBJECTS ?= $(GROWN_OBJECTS)+household:120:0:tin
+TIN_SCENES ?= 1400
+# The shipped checkpoint's run (f61451e9, from 5dbfd450). Each round starts from the shipped weights;
 # a further round takes another TRAIN_SEED (its own sample order and output folder).
 TRAIN_MINUTES ?= 45
-TRAIN_SEED ?= 6
+TRAIN_SEED ?= 7
 HELDOUT_DATA ?= datasets/heldout_v5
 BUILD := OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0
 dataset: setup
 	$(BUILD) --objects $(OBJECTS) --scenes $(SCENES)
 	$(BUILD) --objects $(GROWN_OBJECTS) --scenes $(GROWN_SCENES)
+	test "$(TIN_SCENES)" = 0 || $(BUILD) --objects $(TIN_OBJECTS) --scenes $(TIN_SCENES)
 	OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(HELDOUT_DATA) --objects heldout --split val \
 		--workers 2 --seed 0
 

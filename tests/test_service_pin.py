@@ -5,8 +5,8 @@ The hashes were computed with the code of 2026-12-16 (before the service and Det
 restructured for issues 11 and 14) and recomputed, unchanged code, for the shipped checkpoints
 d2f2f3b8 (the fine-tune on household shapes and clutter scenes), 81e47603 (its fine-tune on
 mixed_v6 with 1-2 views per cloud), 985116ef (its fine-tune on mixed_v6 with version-2 scene
-labels), c9c7d11f (a second such round, another seed) and 5dbfd450 (a third, on mixed_v7's 1,000
-scenes). They move, on purpose, only when
+labels), c9c7d11f (a second such round, another seed), 5dbfd450 (a third, on mixed_v7's 1,000
+scenes) and f61451e9 (a fourth, on mixed_v8: the tins and 1,400 scenes). They move, on purpose, only when
 the model changes (retraining, a new shipped checkpoint) or when the clouds change (the box scene
 in conftest, other world changes); then recompute them with `PIN_PRINT=1 pytest -s` on this file
 and say why in the commit. Any other change that moves them changed the results.
@@ -46,11 +46,11 @@ CASES = [
 ]
 
 PINS = {
-    "default": "fae5d586fd0cf22396b0e580f915378d07b321937088f23243256b51740df79c",
-    "collision": "fc271ea40eed40e0a07252bcbc2766789c739f64c03847b0d4075705fa010885",
-    "crop": "550c7b50dc25123a83b07dfa42bf9e55e242f78dcd410b71ac3a4d33f4230819",
-    "max_opening": "7af714a8e95f4d8253e7b425a1d6b33a6ccd4614e7e3adfe45a51e1d3f114e32",
-    "everything": "1664f809a593f45554f3f3ea9900168a4877a14dc75b52a341ab95c27c20d380",
+    "default": "07075e6bb61eb9a87a3a4a6d41b9f6893388ed8d9282069ff96a641c744c71c0",
+    "collision": "863668ee5fb7168c9e4723724fc3defa5162e868270033b541f9de304be6a176",
+    "crop": "fec278c360ce686e53c66e2dec8e83581f3808de13397181e2402802efd94e05",
+    "max_opening": "6d82609e3ba2cbe7508fe4a92a3f35049d43d1004e6374a1c94dd5c83756efbb",
+    "everything": "eb60d6dfc38537d15b9fe372f0b60ccae866b573549a72bb348e688d95ec69d9",
 }
 
 

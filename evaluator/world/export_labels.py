@@ -1,6 +1,6 @@
 """Copies a built dataset's object labels from the local cache into one bundle of the label store.
 
-    python -m evaluator.world.export_labels --data datasets/mixed_v6 --out evaluator/data/labels/mixed_v6.npz
+    python -m evaluator.world.export_labels --data datasets/mixed_v8 --out evaluator/data/labels/mixed_v8.npz
 
 Judging labels in physics is most of a build's time (docs/dataset.md). A build looks for each
 object's labels in the local cache, then in the store (evaluator/data/labels, or $GDN_LABEL_STORE;

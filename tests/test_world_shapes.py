@@ -1,5 +1,6 @@
 """The household shape generator, the named object sources and the held-out guard (issue 16)."""
 
+import hashlib
 import shutil
 from argparse import Namespace
 from pathlib import Path
@@ -28,6 +29,34 @@ def test_same_seed_same_shapes_other_seed_other_shapes(tmp_path, monkeypatch):
     # A larger count keeps the objects a smaller one had.
     assert [s.name for s in shapes.household_objects(14, seed=4)[:13]] == [s.name for s in b]
     assert sorted({s.name.split("-")[-1] for s in a}) == sorted(shapes.FAMILIES)
+
+
+# sha256 of the OBJ of shape i of seed 0, one of each default family: the shapes every committed label bundle
+# and training set was built from. A change here would silently make a rebuild judge new objects.
+DEFAULT_SHAPE_SHA256 = {
+    "household-0-00000-box": "ad98fb2f393cdab83a8adb2d64200727473972a68177181950325be0c85eba70",
+    "household-0-00001-can": "394f5619f745678d6ada6341e9eda8d4f17e9c100a0c4dbae36582038e7b2d15",
+    "household-0-00002-roller": "fcb784696c4cc5b1728138dcade14d5b403b17c8ca1afa0a3b7d629f86a6a957",
+    "household-0-00003-sphere": "29a5b006b010970316da5d28577ab6387b547d50c636bf2e43a3b85e3901b6ce",
+    "household-0-00004-ellipsoid": "6b769a28c539a556974ba78befd42dc8118b8d894b037caac47e38438a23a6ce",
+    "household-0-00005-cone": "6ea47a06be7ed3507633f1024ca02a89d47f4a7e26f612a2a0f7ab49928a4897",
+    "household-0-00006-capsule": "a86d3711673888bd10d9b53163949a7434c1980b68f51b558a29f6901d9d8333",
+    "household-0-00007-ring": "2cabdd46e6ad77536dc2ef91e4d325390f8aafc911c2d2dba6fb02390d876147",
+    "household-0-00008-rod": "cdc4f09e5d633abdbdd9f714db9bb96e83abe842b8cd19505836de93f3adb975",
+    "household-0-00009-flat": "d7743494e682aa91ffb3f3428335d90f612b785cdf07394fc5331de4ec210ab8",
+    "household-0-00010-cup": "65c5af80ad7c075635061deed82313a6620515e44ebbcb6edaecdfe72c618f13",
+    "household-0-00011-bowl": "5d2222dc84a4dedd1fadf0548e50ef993fa03fe0857f500d59ce86a21c1e6cb6",
+    "household-0-00012-composite": "d7fd72ffc1baeb7b69a5c31c83670544d1c3544fbe150df975b95a88429d5040",
+}
+
+
+def test_the_default_shapes_keep_their_bytes(tmp_path, monkeypatch):
+    monkeypatch.setenv("GDN_WORLD_CACHE", str(tmp_path))
+    specs = shapes.household_objects(len(DEFAULT_SHAPE_SHA256), seed=0)
+    written = {s.name: hashlib.sha256(Path(s.mesh_path).read_bytes()).hexdigest() for s in specs}
+    assert written == DEFAULT_SHAPE_SHA256
+    with pytest.raises(ValueError, match="unknown shape families \\['teapot'\\]"):
+        shapes.make_shape(0, 0, "teapot")
 
 
 def test_sizes_fit_the_hand_and_masses_come_from_realistic_densities():

@@ -191,13 +191,8 @@ def _family_parts(family: str, rng: np.random.Generator) -> list[trimesh.Trimesh
         return [trimesh.creation.box([u(0.04, MAX_GRASP_WIDTH), u(0.08, 0.16), t])]  # a card, a book, a tile
     if family == "cup":
         r, h, wall, base = u(0.025, 0.042), u(0.06, 0.12), u(0.003, 0.006), u(0.004, 0.008)
-        parts = _wall((r - wall, r - wall), (r, r), (0.0, h)) + [_cylinder(r - wall + OVERLAP, base)]
-        if rng.uniform() < 0.5:  # a handle: half a ring on the +x side, its ends on the wall
-            minor = u(0.004, 0.007)
-            major = u(0.018, max(0.0185, min(0.03, h / 2 - minor - 0.005)))
-            upright = np.array([[0.0, 1, 0], [0, 0, 1], [1, 0, 0]])  # the arc's ends (x) along z, its bulge (y) along x
-            parts += [_moved(m, upright, (r - wall / 2, 0, h / 2)) for m in _torus(major, minor, segments=8, arc=np.pi)]
-        return parts
+        handle = rng.uniform() < 0.5
+        return _cup(r, h, wall, base, (0.004, 0.007) if handle else None, rng)
     if family == "bowl":
         r_top, h, wall = u(0.032, MAX_GRASP_WIDTH / 2), u(0.03, 0.06), u(0.003, 0.006)
         r_bottom = u(0.5, 0.75) * r_top
@@ -209,7 +204,19 @@ def _family_parts(family: str, rng: np.random.Generator) -> list[trimesh.Trimesh
         narrow = u(0.05, MAX_GRASP_WIDTH)
         wide = narrow if rng.uniform() < 0.5 else min(narrow * u(1.1, 1.6), 0.13)
         return [_cylinder(wide / 2, u(0.025, min(0.075, narrow)), aspect=narrow / wide)]
-    raise ValueError(f"unknown shape family {family!r}; one of {ALL_FAMILIES}")
+    raise AssertionError(f"shape family {family!r} is in ALL_FAMILIES but has no builder")
+
+
+def _cup(r, h, wall, base, handle_minor, rng) -> list[trimesh.Trimesh]:
+    """A wall of outer radius r and height h on a base; with handle_minor (a range of its tube's radius), a
+    handle: half a ring on the +x side, its ends on the wall."""
+    parts = _wall((r - wall, r - wall), (r, r), (0.0, h)) + [_cylinder(r - wall + OVERLAP, base)]
+    if handle_minor is not None:
+        minor = rng.uniform(*handle_minor)
+        major = rng.uniform(0.018, max(0.0185, min(0.03, h / 2 - minor - 0.005)))
+        upright = np.array([[0.0, 1, 0], [0, 0, 1], [1, 0, 0]])  # the arc's ends (x) along z, its bulge (y) along x
+        parts += [_moved(m, upright, (r - wall / 2, 0, h / 2)) for m in _torus(major, minor, segments=8, arc=np.pi)]
+    return parts
 
 
 def _composite(rng: np.random.Generator) -> list[trimesh.Trimesh]:
@@ -260,11 +267,17 @@ def union_volume(parts, n: int = 40000) -> float:
     return float(inside.mean() * np.prod(hi - lo))
 
 
+def check_families(families) -> None:
+    """Raises ValueError naming every unknown family at once, and the known ones."""
+    unknown = [f for f in families if f not in ALL_FAMILIES]
+    if unknown:
+        raise ValueError(f"household: unknown shape families {unknown}; known: {', '.join(ALL_FAMILIES)}")
+
+
 def make_shape(seed: int, index: int, family: str | None = None) -> Shape:
     """Shape `index` of the household set of `seed` (its family: FAMILIES[index % 13] unless given)."""
     family = family or FAMILIES[index % len(FAMILIES)]
-    if family not in ALL_FAMILIES:
-        raise ValueError(f"unknown shape family {family!r}; one of {ALL_FAMILIES}")
+    check_families((family,))
     rng = np.random.default_rng([seed, index, ALL_FAMILIES.index(family)])
     for _ in range(100):  # redraw until size and mass are a household object's
         parts = _family_parts(family, rng)
@@ -316,9 +329,7 @@ def household_objects(count: int, seed: int = 0, families: tuple[str, ...] | Non
     whose files were deleted is made again)."""
     if count < 1:
         raise ValueError(f"household: the count must be positive, not {count}")
-    unknown = [f for f in families or () if f not in ALL_FAMILIES]
-    if unknown:
-        raise ValueError(f"household: unknown shape families {unknown}; known: {', '.join(ALL_FAMILIES)}")
+    check_families(families or ())
     families = tuple(families) if families else None
     folder = household_dir(seed, families)
     index_file = folder / "index.json"

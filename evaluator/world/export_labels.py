@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model.fileio import savez_atomic
+from .store import write_bundle
 
 
 def export(data: Path, out: Path, objects: str | None = None) -> dict:
@@ -43,12 +43,9 @@ def export(data: Path, out: Path, objects: str | None = None) -> dict:
         if not cached.exists():
             missing.append(spec.name)
             continue
-        key = labels.store_key(spec, pose, label_params)
         with np.load(cached) as z:
-            entries |= {f"{key}/{field}": z[field] for field in labels.LABEL_FIELDS}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    savez_atomic(out, compressed=True, **entries)
-    return {"exported": len(entries) // len(labels.LABEL_FIELDS), "missing": missing}
+            entries[labels.store_key(spec, pose, label_params)] = {field: z[field] for field in labels.LABEL_FIELDS}
+    return {"exported": write_bundle(out, entries), "missing": missing}
 
 
 def main(argv=None) -> None:

@@ -41,10 +41,8 @@ settings and LABELLER_VERSION (same seed, same labels).
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -63,6 +61,7 @@ from model.gripper import (
 
 from .objects import ObjectModel, ObjectSpec, cache_dir, content_key, spec_key
 from .scene import object_pose_matrix
+from .store import BundleStore
 
 LABELLER_VERSION = 5  # part of every cache key: bump whenever labels would change (5: verified by physics)
 
@@ -481,31 +480,16 @@ def _labels_from(arrays, source: str) -> Labels:
     return Labels(grasps, np.asarray(arrays["grasp_good"]), int(arrays["n_candidates"]), int(arrays["n_executed"]))
 
 
-def label_store() -> Path:
-    """The committed labels: evaluator/data/labels, or $GDN_LABEL_STORE (export_labels writes its bundles)."""
-    return Path(os.environ.get("GDN_LABEL_STORE", Path(__file__).resolve().parents[1] / "data" / "labels"))
-
-
-@functools.lru_cache(maxsize=8)
-def _store_index(store: str) -> dict[str, Path]:
-    """{entry name: its bundle} over the store's bundles; read once per process (bundles are only added)."""
-    index = {}
-    for bundle in sorted(Path(store).glob("*.npz")):
-        with np.load(bundle) as z:
-            index |= {name.partition("/")[0]: bundle for name in z.files}
-    return index
+# The committed labels: evaluator/data/labels, or $GDN_LABEL_STORE (export_labels writes its bundles)
+LABEL_STORE = BundleStore("GDN_LABEL_STORE", "labels")
 
 
 def stored_labels(
     spec: ObjectSpec, pose: np.ndarray, params: LabelParams, gripper: GripperSpec = DEFAULT_GRIPPER
 ) -> Labels | None:
     """These labels from the label store, or None when it lacks them."""
-    key = store_key(spec, pose, params, gripper)
-    bundle = _store_index(str(label_store())).get(key)
-    if bundle is None:
-        return None
-    with np.load(bundle) as z:
-        return _labels_from({f: z[f"{key}/{f}"] for f in LABEL_FIELDS}, f"{bundle}:{key}")
+    found = LABEL_STORE.get(store_key(spec, pose, params, gripper))
+    return None if found is None else _labels_from(*found)
 
 
 def cached_labels(

@@ -14,7 +14,10 @@ with the origin moved to the centre of mass, so a PyBullet base pose is the obje
 - `mesh`: the full triangle mesh (trimesh), for labels and surface checks;
 - `parts`: convex pieces for physics. Concave meshes are never handed to PyBullet as one convex
   hull: each connected component that is convex stays itself, a concave one is decomposed with
-  CoACD; the pieces are cached as one multi-object OBJ, which PyBullet loads as a compound.
+  CoACD; the pieces are cached as one multi-object OBJ, which PyBullet loads as a compound. CoACD
+  takes seconds to minutes a mesh, so the pieces of the shipped training and evaluation sets are
+  also committed (the geometry store, evaluator/data/geometry; export_geometry writes its bundles):
+  a fresh machine takes them from there, the same pieces as the machine that made them.
 - `sample_surface(n, seed)`: points and outward normals on the *outer* surface (faces hidden
   inside another component, as in random_urdfs' overlapping cubes, are not surface).
 A mesh that cannot serve raises `BrokenMeshError` with the reason; the dataset builder records it.
@@ -36,13 +39,15 @@ import trimesh
 from model.fileio import savez_atomic, write_text_atomic
 
 from . import physics
+from .store import DATA_DIR, BundleStore
 
-DATA_DIR = Path(__file__).resolve().parent.parent / "data"
 SPLIT_FILE = DATA_DIR / "split.json"
 MESH_SUFFIXES = (".obj", ".stl")
 GEOMETRY_VERSION = 1  # bump when the cached pieces would change
 MIN_EXTENT, MAX_EXTENT = 0.005, 0.5  # metres: outside this the scale (units) is surely wrong
 CONVEX_RATIO = 0.95  # a component whose volume is >= this share of its hull counts as convex
+# Committed convex pieces, named by geometry_entry: evaluator/data/geometry, or $GDN_GEOMETRY_STORE
+GEOMETRY_STORE = BundleStore("GDN_GEOMETRY_STORE", "geometry")
 
 
 class BrokenMeshError(ValueError):
@@ -276,13 +281,55 @@ def _parts_file(spec: ObjectSpec) -> Path:
     return cdir / f"{spec.name}-{spec_key(spec)}.npz"
 
 
+def geometry_entry(spec: ObjectSpec) -> str:
+    """The geometry store's name of a spec's geometry: from the mesh's bytes (content_key), not its path."""
+    return f"{spec.name}-{content_key(spec)}"
+
+
+def geometry_arrays(parts: list[np.ndarray], com: np.ndarray, inertia: np.ndarray) -> dict[str, np.ndarray]:
+    """The arrays of a cache file or a store entry: p0, p1, ... (each piece's vertices as decomposed, before
+    recentring), and the centre of mass and inertia of their union (_mass_properties)."""
+    return {f"p{i}": v for i, v in enumerate(parts)} | {"com": com, "inertia": inertia}
+
+
+def _from_arrays(arrays) -> tuple[list[np.ndarray], np.ndarray | None, np.ndarray | None]:
+    names = sorted((k for k in arrays if k.startswith("p")), key=lambda k: int(k[1:]))
+    return [np.asarray(arrays[k]) for k in names], arrays.get("com"), arrays.get("inertia")
+
+
+def _cached_geometry(spec: ObjectSpec, bounds: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray] | None:
+    """(pieces, com, inertia) from the local cache, else the geometry store (then cached), else None. A cache
+    file of before the mass properties were kept gets them now."""
+    parts_file = _parts_file(spec)
+    if parts_file.exists():
+        with np.load(parts_file) as z:
+            arrays = {k: z[k] for k in z.files}
+    else:
+        found = GEOMETRY_STORE.get(geometry_entry(spec))
+        if found is None:
+            return None
+        arrays = found[0]
+    parts, com, inertia = _from_arrays(arrays)
+    if com is None:
+        com, inertia = _mass_properties(parts, spec.mass, bounds)
+    if "com" not in arrays or not parts_file.exists():
+        savez_atomic(parts_file, **geometry_arrays(parts, com, inertia))
+    return parts, com, inertia
+
+
+def stored_geometry_arrays(spec: ObjectSpec) -> dict[str, np.ndarray]:
+    """A loaded spec's geometry as the store holds it (export_geometry); load_object(spec) first."""
+    with np.load(_parts_file(spec)) as z:
+        return {k: z[k] for k in z.files}
+
+
 def is_prepared(spec: ObjectSpec) -> bool:
     """The spec's convex pieces are cached: load_object is quick (no decomposition)."""
     return not spec.broken and _parts_file(spec).exists()
 
 
 def load_object(spec: ObjectSpec) -> ObjectModel:
-    """Loads, checks, recentres and decomposes a mesh (pieces cached); raises BrokenMeshError."""
+    """Loads, checks, recentres and decomposes a mesh (pieces and mass properties cached); raises BrokenMeshError."""
     if spec.broken:
         raise BrokenMeshError(spec.broken)
     path = Path(spec.mesh_path)
@@ -306,17 +353,15 @@ def load_object(spec: ObjectSpec) -> ObjectModel:
         )
 
     key = spec_key(spec)
-    parts_file = _parts_file(spec)
-    cdir = parts_file.parent
-    if parts_file.exists():
-        with np.load(parts_file) as z:
-            parts = [z[k] for k in sorted(z.files, key=lambda s: int(s[1:]))]
-    else:
+    cdir = _parts_file(spec).parent
+    geometry = _cached_geometry(spec, mesh.bounds)
+    if geometry is None:
         parts = _convex_parts(mesh, spec.name)
-        savez_atomic(parts_file, **{f"p{i}": v for i, v in enumerate(parts)})
-
-    # Centre of mass and inertia of the union of the pieces (overlaps counted once), seeded Monte Carlo.
-    com, inertia = _mass_properties(parts, spec.mass, mesh.bounds)
+        # Centre of mass and inertia of the union of the pieces (overlaps counted once), seeded Monte Carlo.
+        com, inertia = _mass_properties(parts, spec.mass, mesh.bounds)
+        savez_atomic(_parts_file(spec), **geometry_arrays(parts, com, inertia))
+    else:
+        parts, com, inertia = geometry
     mesh.apply_translation(-com)
     parts = [v - com for v in parts]
     model = ObjectModel(spec, mesh, parts, "", "", inertia)

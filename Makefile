@@ -36,6 +36,10 @@ GROWN_OBJECTS ?= random_urdfs:150+household:350
 GROWN_SCENES ?= 1000
 TIN_OBJECTS ?= $(GROWN_OBJECTS)+household:120:0:tin
 TIN_SCENES ?= 1400
+# A fourth step, off unless MUG_SCENES is set: datasets/mixed_v9, v8 grown by 60 generated mugs and 400 scenes
+# (make dataset DATA=datasets/mixed_v9 MUG_SCENES=1800; the training set of the next round, not yet shipped).
+MUG_OBJECTS ?= $(TIN_OBJECTS)+household:60:0:mug
+MUG_SCENES ?= 0
 # The shipped checkpoint's run (f61451e9, from 5dbfd450). Each round starts from the shipped weights;
 # a further round takes another TRAIN_SEED (its own sample order and output folder).
 TRAIN_MINUTES ?= 45
@@ -46,6 +50,7 @@ dataset: setup
 	$(BUILD) --objects $(OBJECTS) --scenes $(SCENES)
 	$(BUILD) --objects $(GROWN_OBJECTS) --scenes $(GROWN_SCENES)
 	test "$(TIN_SCENES)" = 0 || $(BUILD) --objects $(TIN_OBJECTS) --scenes $(TIN_SCENES)
+	test "$(MUG_SCENES)" = 0 || $(BUILD) --objects $(MUG_OBJECTS) --scenes $(MUG_SCENES)
 	OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(HELDOUT_DATA) --objects heldout --split val \
 		--workers 2 --seed 0
 

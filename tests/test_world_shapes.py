@@ -86,6 +86,11 @@ def test_a_named_family_set_is_its_own_and_leaves_the_default_set_as_it_was(tmp_
         height, narrow, wide = np.sort(tin.parts[0].extents)  # axis-aligned: the section is along x, y
         assert height == pytest.approx(tin.parts[0].extents[2]) and height <= narrow <= shapes.MAX_GRASP_WIDTH
         assert narrow <= wide <= 0.13 and shapes.MASS_RANGE[0] <= tin.mass <= shapes.MASS_RANGE[1]
+    for i in range(12):  # mugs: a cup's wall and base, always a handle, and a ceramic's weight
+        mug = shapes.make_shape(0, i, "mug")
+        assert len(mug.parts) == shapes.SEGMENTS + 1 + 8  # the wall's segments, the base, the handle's
+        diameter = np.ptp(np.concatenate([m.vertices for m in mug.parts[: shapes.SEGMENTS]])[:, 1])
+        assert 0.06 - 1e-3 <= diameter <= shapes.MAX_GRASP_WIDTH and 0.15 <= mug.mass <= shapes.MASS_RANGE[1]
     mixed = shapes.household_objects(4, seed=1, families=("tin", "cone"))
     assert [s.name.split("-")[-1] for s in mixed] == ["tin", "cone", "tin", "cone"]
     with pytest.raises(ValueError, match="unknown shape families \\['teapot'\\]"):

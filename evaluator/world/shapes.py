@@ -12,7 +12,9 @@ composites of two or three primitives (bottles, mallets, stacked blocks).
 Families added since (`EXTRA_FAMILIES`) are not in that rotation, so that object i of a seed stays
 the shape it always was; a set of them is asked for by name (`household_objects(families=...)`,
 `--objects household:COUNT:SEED:tin`): tins, squat cylinders wider than tall with a round or oval
-section (food tins, jars, pucks), a shape between the tall cans and the thin flat discs.
+section (food tins, jars, pucks), a shape between the tall cans and the thin flat discs; mugs, cups
+60-85 mm across with thick ceramic walls and always a handle, a few hundred grams where most cups
+weigh tens.
 
 Every shape is built from convex pieces directly: a ring is 16 tube segments, a cup is a base and
 16 wall segments, a bowl the same with slanted walls. Neighbouring pieces overlap a little and
@@ -56,7 +58,7 @@ FAMILIES = (
     "bowl",
     "composite",
 )
-EXTRA_FAMILIES = ("tin",)
+EXTRA_FAMILIES = ("tin", "mug")
 ALL_FAMILIES = FAMILIES + EXTRA_FAMILIES
 MAX_GRASP_WIDTH = 0.085  # m: the smallest extent of every shape; the hand opens 98.6 mm
 MAX_EXTENT = 0.20  # m: nothing longer (a long rod, a plate)
@@ -79,6 +81,7 @@ DENSITY = {
     "bowl": (900, 2300),
     "composite": (300, 1000),
     "tin": (250, 1100),  # tape without a core, pucks .. full food tins
+    "mug": (1900, 2500),  # earthenware .. porcelain
 }
 
 
@@ -193,6 +196,9 @@ def _family_parts(family: str, rng: np.random.Generator) -> list[trimesh.Trimesh
         r, h, wall, base = u(0.025, 0.042), u(0.06, 0.12), u(0.003, 0.006), u(0.004, 0.008)
         handle = rng.uniform() < 0.5
         return _cup(r, h, wall, base, (0.004, 0.007) if handle else None, rng)
+    if family == "mug":  # a cup with thick ceramic walls, always a handle: as heavy as a mug of the kitchen
+        r, h, wall, base = u(0.03, MAX_GRASP_WIDTH / 2), u(0.07, 0.11), u(0.004, 0.007), u(0.006, 0.01)
+        return _cup(r, h, wall, base, (0.005, 0.008), rng)
     if family == "bowl":
         r_top, h, wall = u(0.032, MAX_GRASP_WIDTH / 2), u(0.03, 0.06), u(0.003, 0.006)
         r_bottom = u(0.5, 0.75) * r_top

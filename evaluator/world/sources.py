@@ -8,8 +8,8 @@ An `--objects` value is one source or several joined with "+":
 - `random_urdfs[:COUNT]`: PyBullet's 1,000 random_urdfs (or the first COUNT by name, 000 on), split
   by the committed split.json, so a larger COUNT keeps every object's split;
 - `household[:COUNT[:SEED[:FAMILY,...]]]`: COUNT (default 500) generated household shapes of SEED
-  (default 0) (evaluator.world.shapes), of every family in turn or of the named ones (`tin` is only
-  drawn by name); split 4:1 by a hash of each name, so a larger COUNT keeps every object's split;
+  (default 0) (evaluator.world.shapes), of every family in turn or of the named ones (`tin` and `mug`
+  are only drawn by name); split 4:1 by a hash of each name, so a larger COUNT keeps every object's split;
 - `heldout`: the public held-out set below, all of it "val": never trained on, always reported;
 - anything else: a folder of URDF/OBJ/STL files (objects.folder_objects), split 4:1 (make_split).
 

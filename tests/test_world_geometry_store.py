@@ -46,8 +46,8 @@ def test_a_fresh_machine_takes_the_pieces_from_the_store_and_a_changed_mesh_is_d
         np.testing.assert_array_equal(again.inertia, first[spec.name].inertia)
         assert objects.is_prepared(spec)  # and now in this machine's cache
 
-    # Other bytes name another entry: the store has nothing for them.
-    monkeypatch.setenv("GDN_WORLD_CACHE", str(tmp_path / "cache_c"))
+    # Other bytes name another entry, and another cache file: a mesh edited in place (here to the same
+    # file size) is decomposed anew, neither the store nor this machine's cache has it.
     trimesh.creation.annulus(r_min=0.02, r_max=0.031, height=0.04).export(moved / "ring.obj")
     ring = next(s for s in objects.folder_objects(moved, scale=1.0) if s.name == "ring")
     with pytest.raises(AssertionError, match="CoACD ran"):

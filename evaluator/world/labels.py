@@ -59,7 +59,7 @@ from model.gripper import (
     in_closing_region,
 )
 
-from .objects import ObjectModel, ObjectSpec, cache_dir, content_key, spec_key
+from .objects import ObjectModel, ObjectSpec, cache_dir, content_key
 from .scene import object_pose_matrix
 from .store import BundleStore
 
@@ -449,7 +449,7 @@ def _labels_key(object_key: str, pose: np.ndarray, params: LabelParams, gripper:
 
 def cache_path(spec: ObjectSpec, pose: np.ndarray, params: LabelParams, gripper: GripperSpec = DEFAULT_GRIPPER) -> Path:
     """The local cache's file of these labels (written by cached_labels)."""
-    return cache_dir() / "labels" / f"{spec.name}-{_labels_key(spec_key(spec), pose, params, gripper, 9)}.npz"
+    return cache_dir() / "labels" / f"{spec.name}-{_labels_key(content_key(spec), pose, params, gripper, 9)}.npz"
 
 
 def store_key(spec: ObjectSpec, pose: np.ndarray, params: LabelParams, gripper: GripperSpec = DEFAULT_GRIPPER) -> str:

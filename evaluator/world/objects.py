@@ -15,9 +15,9 @@ with the origin moved to the centre of mass, so a PyBullet base pose is the obje
 - `parts`: convex pieces for physics. Concave meshes are never handed to PyBullet as one convex
   hull: each connected component that is convex stays itself, a concave one is decomposed with
   CoACD; the pieces are cached as one multi-object OBJ, which PyBullet loads as a compound. CoACD
-  takes seconds to minutes a mesh, so the pieces of the shipped training and evaluation sets are
-  also committed (the geometry store, evaluator/data/geometry; export_geometry writes its bundles):
-  a fresh machine takes them from there, the same pieces as the machine that made them.
+  takes seconds to minutes a mesh, so the pieces (and their mass properties) of the training and
+  evaluation sets are also committed (the geometry store, evaluator/data/geometry; export_geometry
+  writes its bundles): a fresh machine takes them from there, the same as the machine that made them.
 - `sample_surface(n, seed)`: points and outward normals on the *outer* surface (faces hidden
   inside another component, as in random_urdfs' overlapping cubes, are not surface).
 A mesh that cannot serve raises `BrokenMeshError` with the reason; the dataset builder records it.
@@ -46,7 +46,7 @@ MESH_SUFFIXES = (".obj", ".stl")
 GEOMETRY_VERSION = 1  # bump when the cached pieces would change
 MIN_EXTENT, MAX_EXTENT = 0.005, 0.5  # metres: outside this the scale (units) is surely wrong
 CONVEX_RATIO = 0.95  # a component whose volume is >= this share of its hull counts as convex
-# Committed convex pieces, named by geometry_entry: evaluator/data/geometry, or $GDN_GEOMETRY_STORE
+# Committed pieces and mass properties, named by geometry_entry: evaluator/data/geometry, or $GDN_GEOMETRY_STORE
 GEOMETRY_STORE = BundleStore("GDN_GEOMETRY_STORE", "geometry")
 
 
@@ -66,7 +66,7 @@ class ObjectSpec:
     def to_dict(self) -> dict:
         d = asdict(self)
         if not d["broken"]:
-            del d["broken"]  # a sound spec's key (spec_key) stays what it was before this field existed
+            del d["broken"]  # a sound spec's key (content_key) stays what it was before this field existed
         return d
 
     def portable_dict(self) -> dict:
@@ -211,18 +211,12 @@ def cache_dir() -> Path:
 
 
 def content_key(spec: ObjectSpec) -> str:
-    """As spec_key, but from the mesh file's bytes instead of its path and size: the same object on any
-    machine, wherever its file lies (the committed label store's key, labels.stored_labels)."""
+    """A short hash naming everything derived from this spec: its name, the mesh file's bytes (not its path,
+    so the same object on any machine, wherever its file lies, and a mesh edited in place is another),
+    scale, mass and GEOMETRY_VERSION. It names the cached and stored pieces and labels."""
     path = Path(spec.mesh_path)
     digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
     blob = json.dumps([spec.to_dict() | {"mesh_path": digest}, GEOMETRY_VERSION], sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def spec_key(spec: ObjectSpec) -> str:
-    """A short hash naming everything derived from this spec (name, file, scale, mass)."""
-    stat = Path(spec.mesh_path).stat() if Path(spec.mesh_path).exists() else None
-    blob = json.dumps([spec.to_dict(), stat.st_size if stat else None, GEOMETRY_VERSION], sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -278,7 +272,7 @@ def _hull_equations(vertices: np.ndarray) -> np.ndarray:
 def _parts_file(spec: ObjectSpec) -> Path:
     cdir = cache_dir() / "geometry"
     cdir.mkdir(parents=True, exist_ok=True)
-    return cdir / f"{spec.name}-{spec_key(spec)}.npz"
+    return cdir / f"{geometry_entry(spec)}.npz"
 
 
 def geometry_entry(spec: ObjectSpec) -> str:
@@ -352,7 +346,7 @@ def load_object(spec: ObjectSpec) -> ObjectModel:
             f"{spec.name}: extents {np.round(ext, 4).tolist()} m are implausible; is --scale {spec.scale} right?"
         )
 
-    key = spec_key(spec)
+    key = content_key(spec)
     cdir = _parts_file(spec).parent
     geometry = _cached_geometry(spec, mesh.bounds)
     if geometry is None:

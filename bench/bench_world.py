@@ -6,7 +6,8 @@ same per-object times for generated household shapes (and the held-out set's loa
     .venv/bin/python bench/bench_world.py --objects 10 --per-class 20 --dataset datasets/random_urdfs_full
     .venv/bin/python bench/bench_world.py --objects 3 --household 26 --heldout --per-class 5  # + generated, held-out
 
-Times are CPU-bound, single-threaded, measured with a fresh label cache; the projection assumes
+Times are CPU-bound, single-threaded, measured with a fresh cache and no geometry store (every mesh
+decomposed here), then the held-out set again from the committed store; the projection assumes
 the 2 workers each have a core of their own. Never pass/fail on time.
 """
 
@@ -40,6 +41,8 @@ def main() -> None:
     )
     args = ap.parse_args()
     os.environ["GDN_WORLD_CACHE"] = tempfile.mkdtemp(prefix="bench_world_")  # nothing cached: real cost
+    committed_store = os.environ.pop("GDN_GEOMETRY_STORE", None)
+    os.environ["GDN_GEOMETRY_STORE"] = tempfile.mkdtemp(prefix="bench_world_store_")  # none: decomposed here
 
     from evaluator.world import camera, objects, scene, shapes, sources
     from evaluator.world.build_dataset import N_VIEWS
@@ -137,6 +140,21 @@ def main() -> None:
         print(
             f"held-out set: {len(t_held)} objects, load {np.mean(t_held):.2f} s per object, "
             f"max {np.max(t_held):.2f} s (once: cached)"
+        )
+        # A fresh machine with the committed geometry store: the same objects, nothing in the local cache.
+        os.environ["GDN_WORLD_CACHE"] = tempfile.mkdtemp(prefix="bench_world_")
+        if committed_store is None:
+            os.environ.pop("GDN_GEOMETRY_STORE")
+        else:
+            os.environ["GDN_GEOMETRY_STORE"] = committed_store
+        t_stored = []
+        for spec in sources.heldout_objects():
+            t0 = time.process_time()
+            objects.load_object(spec)
+            t_stored.append(time.process_time() - t0)
+        print(
+            f"held-out set from the geometry store, fresh cache: load {np.mean(t_stored):.2f} s per object, "
+            f"max {np.max(t_stored):.2f} s ({np.sum(t_held) / np.sum(t_stored):.1f}x faster than decomposing)"
         )
     print("physics validation of labels (fresh labels of these objects):")
     validate_main(["--split", "val", "--limit", str(args.objects), "--per-class", str(args.per_class)])

@@ -5,11 +5,11 @@
 
 CoACD's decomposition of a concave mesh, and the Monte Carlo estimate of the centre of mass and inertia
 of its pieces, are most of what a fresh machine spends on an object whose labels the label store already
-holds, and the Monte Carlo a quarter of a clutter scene's build (docs/dataset.md). `objects.load_object`
-looks for them in the local cache, then in the geometry store (evaluator/data/geometry, or
-$GDN_GEOMETRY_STORE), and computes only what neither has. An entry is named by the mesh's bytes, scale, mass and
-GEOMETRY_VERSION (objects.geometry_entry), so a changed mesh finds nothing and is decomposed anew. Each
-object is loaded here (decomposed if this machine has not yet done it), so any --objects value serves.
+holds (docs/dataset.md). `objects.load_object` looks for them in the local cache, then in the geometry
+store (evaluator/data/geometry, or $GDN_GEOMETRY_STORE), and computes only what neither has. An entry is
+named by the mesh's bytes, scale, mass and GEOMETRY_VERSION (objects.geometry_entry), so a changed mesh
+finds nothing and is decomposed anew. Each object is loaded here (decomposed if this machine has not yet
+done it), so any --objects value serves.
 """
 
 from __future__ import annotations

@@ -15,9 +15,9 @@ with the origin moved to the centre of mass, so a PyBullet base pose is the obje
 - `parts`: convex pieces for physics. Concave meshes are never handed to PyBullet as one convex
   hull: each connected component that is convex stays itself, a concave one is decomposed with
   CoACD; the pieces are cached as one multi-object OBJ, which PyBullet loads as a compound. CoACD
-  takes seconds to minutes a mesh, so the pieces (and their mass properties) of the training and
-  evaluation sets are also committed (the geometry store, evaluator/data/geometry; export_geometry
-  writes its bundles): a fresh machine takes them from there, the same as the machine that made them.
+  takes seconds to minutes a mesh, so the pieces (and their mass properties) of the training set are
+  also committed (the geometry store, evaluator/data/geometry; export_geometry writes its bundles): a
+  fresh machine takes them from there, the same as the machine that made them.
 - `sample_surface(n, seed)`: points and outward normals on the *outer* surface (faces hidden
   inside another component, as in random_urdfs' overlapping cubes, are not surface).
 A mesh that cannot serve raises `BrokenMeshError` with the reason; the dataset builder records it.
@@ -269,14 +269,15 @@ def _hull_equations(vertices: np.ndarray) -> np.ndarray:
     return ConvexHull(vertices).equations
 
 
-def _parts_file(spec: ObjectSpec) -> Path:
+def _parts_file(entry: str) -> Path:
+    """The local cache's file of an entry's geometry (named as its store entry, geometry_entry)."""
     cdir = cache_dir() / "geometry"
     cdir.mkdir(parents=True, exist_ok=True)
-    return cdir / f"{geometry_entry(spec)}.npz"
+    return cdir / f"{entry}.npz"
 
 
 def geometry_entry(spec: ObjectSpec) -> str:
-    """The geometry store's name of a spec's geometry: from the mesh's bytes (content_key), not its path."""
+    """The name of a spec's geometry, in the local cache and the store: from the mesh's bytes (content_key)."""
     return f"{spec.name}-{content_key(spec)}"
 
 
@@ -286,40 +287,31 @@ def geometry_arrays(parts: list[np.ndarray], com: np.ndarray, inertia: np.ndarra
     return {f"p{i}": v for i, v in enumerate(parts)} | {"com": com, "inertia": inertia}
 
 
-def _from_arrays(arrays) -> tuple[list[np.ndarray], np.ndarray | None, np.ndarray | None]:
-    names = sorted((k for k in arrays if k.startswith("p")), key=lambda k: int(k[1:]))
-    return [np.asarray(arrays[k]) for k in names], arrays.get("com"), arrays.get("inertia")
-
-
-def _cached_geometry(spec: ObjectSpec, bounds: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray] | None:
-    """(pieces, com, inertia) from the local cache, else the geometry store (then cached), else None. A cache
-    file of before the mass properties were kept gets them now."""
-    parts_file = _parts_file(spec)
+def _cached_geometry(entry: str) -> tuple[list[np.ndarray], np.ndarray, np.ndarray] | None:
+    """(pieces, com, inertia) from the local cache, else the geometry store (then cached), else None."""
+    parts_file = _parts_file(entry)
     if parts_file.exists():
         with np.load(parts_file) as z:
             arrays = {k: z[k] for k in z.files}
     else:
-        found = GEOMETRY_STORE.get(geometry_entry(spec))
+        found = GEOMETRY_STORE.get(entry)
         if found is None:
             return None
         arrays = found[0]
-    parts, com, inertia = _from_arrays(arrays)
-    if com is None:
-        com, inertia = _mass_properties(parts, spec.mass, bounds)
-    if "com" not in arrays or not parts_file.exists():
-        savez_atomic(parts_file, **geometry_arrays(parts, com, inertia))
-    return parts, com, inertia
+        savez_atomic(parts_file, **arrays)
+    names = sorted((k for k in arrays if k.startswith("p")), key=lambda k: int(k[1:]))
+    return [np.asarray(arrays[k]) for k in names], arrays["com"], arrays["inertia"]
 
 
 def stored_geometry_arrays(spec: ObjectSpec) -> dict[str, np.ndarray]:
     """A loaded spec's geometry as the store holds it (export_geometry); load_object(spec) first."""
-    with np.load(_parts_file(spec)) as z:
+    with np.load(_parts_file(geometry_entry(spec))) as z:
         return {k: z[k] for k in z.files}
 
 
 def is_prepared(spec: ObjectSpec) -> bool:
     """The spec's convex pieces are cached: load_object is quick (no decomposition)."""
-    return not spec.broken and _parts_file(spec).exists()
+    return not spec.broken and _parts_file(geometry_entry(spec)).exists()
 
 
 def load_object(spec: ObjectSpec) -> ObjectModel:
@@ -346,21 +338,21 @@ def load_object(spec: ObjectSpec) -> ObjectModel:
             f"{spec.name}: extents {np.round(ext, 4).tolist()} m are implausible; is --scale {spec.scale} right?"
         )
 
-    key = content_key(spec)
-    cdir = _parts_file(spec).parent
-    geometry = _cached_geometry(spec, mesh.bounds)
+    entry = geometry_entry(spec)  # hashes the mesh file: once per load
+    geometry = _cached_geometry(entry)
     if geometry is None:
         parts = _convex_parts(mesh, spec.name)
         # Centre of mass and inertia of the union of the pieces (overlaps counted once), seeded Monte Carlo.
         com, inertia = _mass_properties(parts, spec.mass, mesh.bounds)
-        savez_atomic(_parts_file(spec), **geometry_arrays(parts, com, inertia))
+        savez_atomic(_parts_file(entry), **geometry_arrays(parts, com, inertia))
     else:
         parts, com, inertia = geometry
     mesh.apply_translation(-com)
     parts = [v - com for v in parts]
     model = ObjectModel(spec, mesh, parts, "", "", inertia)
-    model.collision_file = _write_obj(cdir / f"{spec.name}-{key}-collision.obj", parts)
-    model.visual_file = _write_obj(cdir / f"{spec.name}-{key}-visual.obj", [mesh.vertices], [mesh.faces])
+    cdir = _parts_file(entry).parent
+    model.collision_file = _write_obj(cdir / f"{entry}-collision.obj", parts)
+    model.visual_file = _write_obj(cdir / f"{entry}-visual.obj", [mesh.vertices], [mesh.faces])
     return model
 
 

@@ -1,7 +1,7 @@
 """Committed bundles of derived arrays, so that a fresh machine rebuilds without recomputing them.
 
     LABELS = BundleStore("GDN_LABEL_STORE", "labels")        # evaluator/data/labels/*.npz
-    arrays = LABELS.get("household-0-00001-can-1a2b...")   # {field: array}, or None
+    arrays, source = LABELS.get("household-0-00001-can-1a2b...")   # ({field: array}, "BUNDLE:ENTRY"), or None
     write_bundle(path, {entry: {field: array}})
 
 A bundle is one compressed .npz whose arrays are named "ENTRY/FIELD"; a store is a folder of bundles

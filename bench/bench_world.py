@@ -116,19 +116,25 @@ def main() -> None:
             f"good median {np.median(hh[4]):.0f}, min {np.min(hh[4])}"
         )
         models = [objects.load_object(spec) for spec in household]
-        t_pile, held = [], []
+        t_pile, t_placed, held = [], [], []
         for seed in range(args.piles):  # 7 household shapes dropped into the tray, as the clutter task does
-            chosen = np.random.default_rng(seed).choice(len(models), size=min(7, len(models)), replace=False)
+            drawn = np.random.default_rng(seed).choice(len(models), size=min(7, len(models)), replace=False)
+            chosen = [models[i] for i in drawn]
             t0 = time.process_time()
-            sc = scene.make_clutter_scene([models[i] for i in chosen], seed=seed)
+            sc = scene.make_clutter_scene(chosen, seed=seed)
             t_pile.append(time.process_time() - t0)
             held.append(sum(sc.in_tray(b) for b in sc.bodies) / len(sc.bodies))
+            poses = np.array([sc.pose(b) for b in sc.bodies])
             sc.close()
+            # The same pile from the scene store: its objects placed at their settled poses, nothing stepped.
+            t0 = time.process_time()
+            scene.placed_clutter_scene(chosen, poses, seed=seed).close()
+            t_placed.append(time.process_time() - t0)
         if t_pile:
             print(
                 f"clutter piles in the tray ({len(t_pile)} of 7 household shapes): {np.mean(t_pile):.2f} s per pile "
-                f"(CPU), "
-                f"{100 * np.mean(held):.0f}% of the objects inside the tray"
+                f"(CPU), {100 * np.mean(held):.0f}% of the objects inside the tray; placed from stored poses "
+                f"{np.mean(t_placed):.3f} s ({np.sum(t_pile) / np.sum(t_placed):.0f}x faster)"
             )
     if args.heldout:
         t_held = []

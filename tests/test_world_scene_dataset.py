@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_world_dataset import QUICK
 
-from evaluator.world import build_dataset, objects, scene, scene_dataset, sources
+from evaluator.world import build_dataset, export_scenes, objects, scene, scene_dataset, sources
 from evaluator.world.labels import LabelParams
 from model.data import GraspDataset, read_object_file
 from model.geometry import Grasps, quaternion_to_matrix
@@ -62,7 +62,8 @@ def test_a_label_with_a_neighbour_between_its_open_fingers_is_not_clear():
 
 
 @pytest.mark.slow
-def test_builder_adds_clutter_scenes_whose_good_grasps_clear_the_pile(tmp_path):
+def test_builder_adds_clutter_scenes_whose_good_grasps_clear_the_pile(tmp_path, monkeypatch):
+    monkeypatch.setenv("GDN_SCENE_STORE", str(tmp_path / "no_scenes"))
     out = tmp_path / "ds"
     args = [
         "--out",
@@ -130,3 +131,32 @@ def test_builder_adds_clutter_scenes_whose_good_grasps_clear_the_pile(tmp_path):
     assert scene_dataset.scene_labels_version(first) == scene_dataset.SCENE_LABELS_VERSION
     assert all(np.array_equal(after[k], v) for k, v in np.load(first).items())
     assert (out / "scenes" / "scene_0001.npz").stat().st_mtime_ns == stamp
+
+    # With the piles in the scene store, a fresh build settles nothing and writes the same scenes.
+    store = tmp_path / "scene_store"
+    assert export_scenes.export(out, store / "s.npz") == 2
+    monkeypatch.setenv("GDN_SCENE_STORE", str(store))
+    built = {f.name: dict(np.load(f).items()) for f in sorted((out / "scenes").glob("*.npz"))}
+    for f in (out / "scenes").glob("*.npz"):
+        f.unlink()
+
+    def settling(*args, **kwargs):
+        raise AssertionError("a stored pile was settled again")
+
+    monkeypatch.setattr(scene, "make_clutter_scene", settling)
+    m3 = build_dataset.build(build_dataset.parse_args(args))
+    assert m3["complete"] and not m3["failures"] and m3["scenes"] == m["scenes"]
+    for name, before in built.items():
+        again = dict(np.load(out / "scenes" / name).items())
+        assert again.keys() == before.keys()
+        for k in before:
+            if before[k].dtype.kind == "f":  # PyBullet's pose round trip moves the last bit
+                np.testing.assert_allclose(again[k], before[k], rtol=0, atol=1e-6, err_msg=k)
+            else:
+                np.testing.assert_array_equal(again[k], before[k], err_msg=k)
+    # A pile settled under other physics is not that pile: the entry changes with the physics.
+    names = [str(n) for n in built["scene_0000.npz"]["object_names"]]
+    members = [(specs[n], out / "objects" / f"{n}.npz") for n in names]
+    params = json.loads((out / "build_params.json").read_text())["params"]
+    monkeypatch.setattr(scene.physics, "ROLLING_FRICTION", 0.002)
+    assert "settled again" in scene_dataset.build_scene(0, members, str(tmp_path / "elsewhere"), params, 0)["reason"]

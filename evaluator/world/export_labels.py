@@ -12,13 +12,12 @@ settings and the labeller version (labels.store_key): anything else finds nothin
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 
-from .store import write_bundle
+from .store import dataset_export_parser, write_bundle
 
 
 def export(data: Path, out: Path, objects: str | None = None) -> dict:
@@ -49,11 +48,7 @@ def export(data: Path, out: Path, objects: str | None = None) -> dict:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", required=True, type=Path, help="a built dataset folder (its manifest.json)")
-    ap.add_argument("--out", required=True, type=Path, help="the bundle to write, e.g. evaluator/data/labels/NAME.npz")
-    ap.add_argument("--objects", default=None, help="the build's --objects (default: its manifest's)")
-    args = ap.parse_args(argv)
+    args = dataset_export_parser(__doc__, "labels").parse_args(argv)
     result = export(args.data, args.out, args.objects)
     print(f"{args.out}: {result['exported']} objects' labels")
     if result["missing"]:

@@ -205,6 +205,18 @@ def make_clutter_scene(models: list[ObjectModel], seed: int, orientations: list 
     return sc
 
 
+def placed_clutter_scene(models: list[ObjectModel], poses: np.ndarray, seed: int) -> Scene:
+    """The tray with each model at its pose (N, 7) as make_clutter_scene left it, without stepping the
+    physics: a pile settled before, its poses kept (scene_dataset.SCENE_STORE)."""
+    if len(models) != len(poses):
+        raise ValueError(f"{len(models)} models but {len(poses)} poses")
+    sc = empty_scene(seed, tray=True)
+    for model, pose in zip(models, poses):
+        sc.bodies.append(spawn(sc.client, model, pose[:3], pose[3:7]))
+        sc.models.append(model)
+    return sc
+
+
 def object_pose_matrix(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(7,) pose -> (R, t) with world = R @ object + t."""
     from model.geometry import quaternion_to_matrix

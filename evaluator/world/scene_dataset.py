@@ -10,7 +10,8 @@ Scene i (seeded by --seed and its name `scene_NNNN`):
 2. dropped into the tray and settled as the evaluator's clutter task does
    (scene.make_clutter_scene), but each in the orientation it was labelled in, turned by a random
    yaw: its labels were drawn from above the table in that pose, and in a random orientation
-   most of them would point into the table;
+   most of them would point into the table. When the scene store (SCENE_STORE) holds the pile
+   already, its objects are placed at its settled poses instead, without stepping the physics;
 3. labels: each object's labels from its objects/NAME.npz, judged there alone on the table, moved
    with the object into its pose in the pile. A good label stays good only where the open hand,
    at the grasp and along the straight approach from the pre-grasp pose, clears the other
@@ -24,6 +25,8 @@ The file has an object file's arrays (docs/contracts.md) plus `object_names` and
 
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +36,8 @@ from model.geometry import Grasps
 from model.gripper import DEFAULT_GRIPPER, closing_region_mask
 from model.seeding import derive_seed, object_seed
 
+from .store import BundleStore
+
 SCENE_OBJECTS = (2, 10)  # objects per scene, both ends included
 SCENE_VIEWS = 8  # views stored per scene; training fuses a random subset (model.train --min-views)
 OBSTACLE_POINTS = 3000  # surface points per neighbour: under 5 mm apart on a 10 cm object
@@ -40,6 +45,11 @@ TRAY_POINT_SPACING = 0.003  # m between points on the tray walls
 # Stored in every scene file; a build rebuilds the scenes of an older version (their objects stay).
 # 2: a good label also holds no neighbour or wall between the open fingers (`clear_of`).
 SCENE_LABELS_VERSION = 2
+# The settled piles of built scenes, named by scene_entry: evaluator/data/scenes, or $GDN_SCENE_STORE
+# (export_scenes writes its bundles). Settling is about half of a scene's time.
+SCENE_STORE = BundleStore("GDN_SCENE_STORE", "scenes")
+# How make_clutter_scene drops and settles a pile; a change there must bump it (it names every entry anew).
+SCENE_POSES_VERSION = 1
 
 
 def scene_name(index: int) -> str:
@@ -110,6 +120,27 @@ def clear_of(obstacles: np.ndarray, grasps: Grasps, params) -> np.ndarray:
     return free
 
 
+def drop_orientations(scene_seed: int, labelled_poses: list[np.ndarray]) -> list[np.ndarray]:
+    """Each member's drop quaternion: the orientation it was labelled in, turned by a seeded random yaw."""
+    yaws = np.random.default_rng(derive_seed(scene_seed, "yaw")).uniform(-np.pi, np.pi, len(labelled_poses))
+    return [yawed(pose[3:7], yaw) for pose, yaw in zip(labelled_poses, yaws)]
+
+
+def scene_entry(name: str, scene_seed: int, specs: list, drops: list[np.ndarray]) -> str:
+    """The scene store's name of a pile: from everything its settling depends on, namely the scene's seed,
+    its members' geometry (objects.geometry_entry, from the meshes' bytes), their drop orientations (to
+    1e-6), the physics settings, the tray and SCENE_POSES_VERSION. A changed input names another entry."""
+    from . import scene
+    from .labels import physics_settings
+    from .objects import geometry_entry
+
+    tray = [scene.TABLE_HALF_EXTENTS, scene.TRAY_INNER_HALF, scene.TRAY_WALL_HEIGHT, scene.TRAY_WALL_THICKNESS]
+    dropping = [scene.CLUTTER_RADIUS, scene.PLACEMENT_TRIES, tray, SCENE_POSES_VERSION]
+    members = [[geometry_entry(spec), np.round(d, 6).tolist()] for spec, d in zip(specs, drops)]
+    blob = json.dumps([scene_seed, members, physics_settings()["physics"], dropping], sort_keys=True)
+    return f"{name}-{hashlib.sha256(blob.encode()).hexdigest()[:16]}"
+
+
 def build_scene(index: int, members: list, out: str, params: dict, seed: int) -> dict:
     """Builds scenes/scene_NNNN.npz from `members` [(spec, objects/NAME.npz path)]; returns its
     manifest record, or {"name", "split", "reason"} on failure."""
@@ -129,9 +160,12 @@ def build_scene(index: int, members: list, out: str, params: dict, seed: int) ->
         for _, path in members:
             with np.load(path) as z:
                 labelled.append((Grasps.from_npz(z, source=str(path)), z["grasp_good"].astype(bool), z["object_pose"]))
-        yaws = np.random.default_rng(derive_seed(s, "yaw")).uniform(-np.pi, np.pi, len(members))
-        drops = [yawed(pose[3:7], yaw) for (_, _, pose), yaw in zip(labelled, yaws)]
-        sc = scene.make_clutter_scene(models, seed=s, orientations=drops)
+        drops = drop_orientations(s, [pose for _, _, pose in labelled])
+        stored = SCENE_STORE.get(scene_entry(name, s, [spec for spec, _ in members], drops))
+        if stored is None:
+            sc = scene.make_clutter_scene(models, seed=s, orientations=drops)
+        else:
+            sc = scene.placed_clutter_scene(models, stored[0]["poses"], seed=s)
         poses = [sc.pose(b) for b in sc.bodies]
         surfaces = [
             (m.mesh.sample(OBSTACLE_POINTS, seed=derive_seed(s, "surface", i)) @ scene.object_pose_matrix(p)[0].T)

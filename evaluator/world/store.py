@@ -12,6 +12,7 @@ input names another entry, which the store lacks.
 
 from __future__ import annotations
 
+import argparse
 import functools
 import os
 from pathlib import Path
@@ -61,3 +62,14 @@ def write_bundle(path: Path, entries: dict[str, dict[str, np.ndarray]]) -> int:
     path.parent.mkdir(parents=True, exist_ok=True)
     savez_atomic(path, compressed=True, **{f"{e}/{f}": a for e, arrays in entries.items() for f, a in arrays.items()})
     return len(entries)
+
+
+def dataset_export_parser(doc: str, folder: str) -> argparse.ArgumentParser:
+    """The command line of an exporter of a built dataset's arrays into a bundle under evaluator/data/FOLDER."""
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0])
+    ap.add_argument("--data", required=True, type=Path, help="a built dataset folder (its manifest.json)")
+    ap.add_argument(
+        "--out", required=True, type=Path, help=f"the bundle to write, e.g. evaluator/data/{folder}/NAME.npz"
+    )
+    ap.add_argument("--objects", default=None, help="the build's --objects (default: its manifest's)")
+    return ap

@@ -5,6 +5,7 @@ same per-object times for generated household shapes (and the held-out set's loa
     .venv/bin/python bench/bench_world.py                       # 5 val objects, 10 labels/class each
     .venv/bin/python bench/bench_world.py --objects 10 --per-class 20 --dataset datasets/random_urdfs_full
     .venv/bin/python bench/bench_world.py --objects 3 --household 26 --heldout --per-class 5  # + generated, held-out
+    .venv/bin/python bench/bench_world.py --objects 0 --household 0 --scene-data datasets/mixed_v9  # scene store only
 
 Times are CPU-bound, single-threaded, measured with a fresh cache and no geometry store (every mesh
 decomposed here), then the held-out set again from the committed store; the projection assumes
@@ -39,6 +40,10 @@ def main() -> None:
     ap.add_argument(
         "--heldout", action="store_true", help="also time loading the held-out set (decomposition of its meshes)"
     )
+    ap.add_argument(
+        "--scene-data", default=None, help="also time building the last --scene-count scenes of this built dataset"
+    )
+    ap.add_argument("--scene-count", type=int, default=20)
     args = ap.parse_args()
     os.environ["GDN_WORLD_CACHE"] = tempfile.mkdtemp(prefix="bench_world_")  # nothing cached: real cost
     committed_store = os.environ.pop("GDN_GEOMETRY_STORE", None)
@@ -75,21 +80,22 @@ def main() -> None:
             )
         return t_load, t_scene, t_label, t_render, goods, bads
 
-    specs = {s.name: s for s in objects.random_urdfs_objects()}
-    names = objects.split_names("val")[: args.objects]
-    t_load, t_scene, t_label, t_render, goods, bads = time_objects([specs[n] for n in names], "object")
-    per_obj = np.mean(t_load) + np.mean(t_scene) + np.mean(t_label) + np.mean(t_render)
-    print(
-        f"labelling: {np.mean(t_label):.2f} s per object (CPU), median {np.median(t_label):.2f}, "
-        f"max {np.max(t_label):.2f}"
-    )
-    print(f"rendering {N_VIEWS} views: {np.mean(t_render):.2f} s per object (CPU)")
-    print(f"whole object (load + settle + label + render): {per_obj:.2f} s")
-    print(f"projected full build, 1,000 objects, 2 workers: {1000 * per_obj / 2 / 60:.1f} min (goal <= 60 min)")
-    print(
-        f"labels per object over {len(names)} objects: good median {np.median(goods):.0f}, min {np.min(goods)}; "
-        f"bad median {np.median(bads):.0f}, min {np.min(bads)}"
-    )
+    if args.objects:  # 0: only the other sections
+        specs = {s.name: s for s in objects.random_urdfs_objects()}
+        names = objects.split_names("val")[: args.objects]
+        t_load, t_scene, t_label, t_render, goods, bads = time_objects([specs[n] for n in names], "object")
+        per_obj = np.mean(t_load) + np.mean(t_scene) + np.mean(t_label) + np.mean(t_render)
+        print(
+            f"labelling: {np.mean(t_label):.2f} s per object (CPU), median {np.median(t_label):.2f}, "
+            f"max {np.max(t_label):.2f}"
+        )
+        print(f"rendering {N_VIEWS} views: {np.mean(t_render):.2f} s per object (CPU)")
+        print(f"whole object (load + settle + label + render): {per_obj:.2f} s")
+        print(f"projected full build, 1,000 objects, 2 workers: {1000 * per_obj / 2 / 60:.1f} min (goal <= 60 min)")
+        print(
+            f"labels per object over {len(names)} objects: good median {np.median(goods):.0f}, min {np.min(goods)}; "
+            f"bad median {np.median(bads):.0f}, min {np.min(bads)}"
+        )
     if args.dataset:
         d = Path(args.dataset)
         m = json.loads((d / "manifest.json").read_text())
@@ -108,11 +114,12 @@ def main() -> None:
         t_gen = (time.process_time() - t0) / len(household)
         hh = time_objects(household, "household")
         whole = t_gen + sum(np.mean(t) for t in hh[:4])
+        against = f" ({whole / per_obj:.2f}x a random_urdfs object in this run)" if args.objects else ""
         print(
             f"household shapes ({len(household)}, seed 0): generate {t_gen:.2f} s, load {np.mean(hh[0]):.2f} s, "
             f"settle "
             f"{np.mean(hh[1]):.2f} s, label {np.mean(hh[2]):.2f} s, render {np.mean(hh[3]):.2f} s per object (CPU); "
-            f"whole object {whole:.2f} s ({whole / per_obj:.2f}x a random_urdfs object in this run); "
+            f"whole object {whole:.2f} s{against}; "
             f"good median {np.median(hh[4]):.0f}, min {np.min(hh[4])}"
         )
         models = [objects.load_object(spec) for spec in household]
@@ -162,8 +169,58 @@ def main() -> None:
             f"held-out set from the geometry store, fresh cache: load {np.mean(t_stored):.2f} s per object, "
             f"max {np.max(t_stored):.2f} s ({np.sum(t_held) / np.sum(t_stored):.1f}x faster than decomposing)"
         )
-    print("physics validation of labels (fresh labels of these objects):")
-    validate_main(["--split", "val", "--limit", str(args.objects), "--per-class", str(args.per_class)])
+    if args.scene_data:
+        time_scenes(Path(args.scene_data), args.scene_count, committed_store)
+    if args.objects:
+        print("physics validation of labels (fresh labels of these objects):")
+        validate_main(["--split", "val", "--limit", str(args.objects), "--per-class", str(args.per_class)])
+
+
+def time_scenes(data: Path, count: int, committed_geometry: str | None) -> None:
+    """Builds the last `count` scenes of a built dataset twice, settling their piles (no scene store) and
+    placing them from the committed scene store; prints the CPU seconds a scene and whether the files agree."""
+    from evaluator.world import objects, scene_dataset, sources
+
+    if committed_geometry is None:
+        os.environ.pop("GDN_GEOMETRY_STORE")
+    else:
+        os.environ["GDN_GEOMETRY_STORE"] = committed_geometry
+    built = json.loads((data / "build_params.json").read_text())
+    specs, _ = sources.select(json.loads((data / "manifest.json").read_text())["params"]["objects"], scale=None)
+    jobs = []
+    for path in sorted((data / "scenes").glob("scene_*.npz"))[-count:]:
+        with np.load(path) as z:
+            names = [str(n) for n in z["object_names"]]
+        jobs.append((int(path.stem.split("_")[1]), [(specs[n], data / "objects" / f"{n}.npz") for n in names]))
+    for _, members in jobs:  # objects loaded once first: a build's objects are cached by the time it makes scenes
+        for spec, _ in members:
+            objects.load_object(spec)
+    committed_scenes = os.environ.pop("GDN_SCENE_STORE", None)
+    times, files = {}, {}
+    for label, store in (("settled", tempfile.mkdtemp(prefix="bench_world_scenes_")), ("stored", committed_scenes)):
+        if store is None:
+            os.environ.pop("GDN_SCENE_STORE", None)  # the committed store, evaluator/data/scenes
+        else:
+            os.environ["GDN_SCENE_STORE"] = store
+        out = Path(tempfile.mkdtemp(prefix="bench_world_built_"))
+        (out / "scenes").mkdir()
+        t0 = time.process_time()
+        for index, members in jobs:
+            res = scene_dataset.build_scene(index, members, str(out), built["params"], built["seed"])
+            if "reason" in res:
+                raise SystemExit(f"{res['name']}: {res['reason']}")
+        times[label] = (time.process_time() - t0) / len(jobs)
+        files[label] = out / "scenes"
+    same = all(
+        np.array_equal(np.load(a)["grasp_good"], np.load(files["stored"] / a.name)["grasp_good"])
+        and np.array_equal(np.load(a)["view_points"], np.load(files["stored"] / a.name)["view_points"])
+        for a in sorted(files["settled"].glob("*.npz"))
+    )
+    print(
+        f"clutter scenes of {data} ({len(jobs)}, objects cached): {times['settled']:.2f} s per scene settled, "
+        f"{times['stored']:.2f} s from the scene store ({times['settled'] / times['stored']:.1f}x faster, CPU); "
+        f"labels and clouds {'the same' if same else 'DIFFERENT'}"
+    )
 
 
 if __name__ == "__main__":

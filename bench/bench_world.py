@@ -28,6 +28,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 
+def use_store(env_var: str, folder: str | None) -> None:
+    """Points a store's environment variable at `folder`, or (None) back at the committed evaluator/data one."""
+    if folder is None:
+        os.environ.pop(env_var, None)
+    else:
+        os.environ[env_var] = folder
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--objects", type=int, default=5, help="val objects to time")
@@ -156,10 +164,7 @@ def main() -> None:
         )
         # A fresh machine with the committed geometry store: the same objects, nothing in the local cache.
         os.environ["GDN_WORLD_CACHE"] = tempfile.mkdtemp(prefix="bench_world_")
-        if committed_store is None:
-            os.environ.pop("GDN_GEOMETRY_STORE")
-        else:
-            os.environ["GDN_GEOMETRY_STORE"] = committed_store
+        use_store("GDN_GEOMETRY_STORE", committed_store)
         t_stored = []
         for spec in sources.heldout_objects():
             t0 = time.process_time()
@@ -181,10 +186,7 @@ def time_scenes(data: Path, count: int, committed_geometry: str | None) -> None:
     placing them from the committed scene store; prints the CPU seconds a scene and whether the files agree."""
     from evaluator.world import objects, scene_dataset, sources
 
-    if committed_geometry is None:
-        os.environ.pop("GDN_GEOMETRY_STORE")
-    else:
-        os.environ["GDN_GEOMETRY_STORE"] = committed_geometry
+    use_store("GDN_GEOMETRY_STORE", committed_geometry)
     built = json.loads((data / "build_params.json").read_text())
     specs, _ = sources.select(json.loads((data / "manifest.json").read_text())["params"]["objects"], scale=None)
     jobs = []
@@ -198,10 +200,7 @@ def time_scenes(data: Path, count: int, committed_geometry: str | None) -> None:
     committed_scenes = os.environ.pop("GDN_SCENE_STORE", None)
     times, files = {}, {}
     for label, store in (("settled", tempfile.mkdtemp(prefix="bench_world_scenes_")), ("stored", committed_scenes)):
-        if store is None:
-            os.environ.pop("GDN_SCENE_STORE", None)  # the committed store, evaluator/data/scenes
-        else:
-            os.environ["GDN_SCENE_STORE"] = store
+        use_store("GDN_SCENE_STORE", store)
         out = Path(tempfile.mkdtemp(prefix="bench_world_built_"))
         (out / "scenes").mkdir()
         t0 = time.process_time()
@@ -211,10 +210,14 @@ def time_scenes(data: Path, count: int, committed_geometry: str | None) -> None:
                 raise SystemExit(f"{res['name']}: {res['reason']}")
         times[label] = (time.process_time() - t0) / len(jobs)
         files[label] = out / "scenes"
+
+    def labels_and_cloud(path: Path) -> tuple[np.ndarray, np.ndarray]:
+        with np.load(path) as z:
+            return z["grasp_good"], z["view_points"]
+
     same = all(
-        np.array_equal(np.load(a)["grasp_good"], np.load(files["stored"] / a.name)["grasp_good"])
-        and np.array_equal(np.load(a)["view_points"], np.load(files["stored"] / a.name)["view_points"])
-        for a in sorted(files["settled"].glob("*.npz"))
+        all(map(np.array_equal, labels_and_cloud(f), labels_and_cloud(files["stored"] / f.name)))
+        for f in sorted(files["settled"].glob("*.npz"))
     )
     print(
         f"clutter scenes of {data} ({len(jobs)}, objects cached): {times['settled']:.2f} s per scene settled, "

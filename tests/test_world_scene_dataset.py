@@ -150,9 +150,9 @@ def test_builder_adds_clutter_scenes_whose_good_grasps_clear_the_pile(tmp_path, 
         again = dict(np.load(out / "scenes" / name).items())
         assert again.keys() == before.keys()
         for k in before:
-            if before[k].dtype.kind == "f":  # PyBullet's pose round trip moves the last bit
-                np.testing.assert_allclose(again[k], before[k], rtol=0, atol=1e-6, err_msg=k)
-            else:
+            if k == "object_poses":  # PyBullet's round trip of a pose moves its last bit
+                np.testing.assert_allclose(again[k], before[k], rtol=0, atol=1e-12)
+            else:  # labels, clouds and cameras: bit for bit
                 np.testing.assert_array_equal(again[k], before[k], err_msg=k)
     # A pile settled under other physics is not that pile: the entry changes with the physics.
     names = [str(n) for n in built["scene_0000.npz"]["object_names"]]

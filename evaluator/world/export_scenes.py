@@ -2,8 +2,8 @@
 
     python -m evaluator.world.export_scenes --data datasets/mixed_v9 --out evaluator/data/scenes/mixed_v9.npz
 
-Dropping a scene's objects into the tray and letting them settle is about half of what a scene costs
-a build (docs/dataset.md). `scene_dataset.build_scene` looks for the pile in the scene store
+Dropping a scene's objects into the tray and letting them settle is half to two thirds of what a scene
+costs a build (docs/dataset.md). `scene_dataset.build_scene` looks for the pile in the scene store
 (evaluator/data/scenes, or $GDN_SCENE_STORE) and places the objects at its poses when it is there, so
 with the shipped training set's bundle committed a fresh machine renders and labels its scenes without
 settling them, and gets the same files. An entry is named by the scene's seed, its members' geometry,

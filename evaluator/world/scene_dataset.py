@@ -46,7 +46,7 @@ TRAY_POINT_SPACING = 0.003  # m between points on the tray walls
 # 2: a good label also holds no neighbour or wall between the open fingers (`clear_of`).
 SCENE_LABELS_VERSION = 2
 # The settled piles of built scenes, named by scene_entry: evaluator/data/scenes, or $GDN_SCENE_STORE
-# (export_scenes writes its bundles). Settling is about half of a scene's time.
+# (export_scenes writes its bundles). Settling is half to two thirds of a scene's CPU (docs/dataset.md).
 SCENE_STORE = BundleStore("GDN_SCENE_STORE", "scenes")
 # How make_clutter_scene drops and settles a pile; a change there must bump it (it names every entry anew).
 SCENE_POSES_VERSION = 1

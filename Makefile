@@ -40,10 +40,11 @@ TIN_SCENES ?= 1400
 # (make dataset DATA=datasets/mixed_v9 MUG_SCENES=1800; the training set of the next round, not yet shipped).
 MUG_OBJECTS ?= $(TIN_OBJECTS)+household:60:0:mug
 MUG_SCENES ?= 0
-# The shipped checkpoint's run (f61451e9, from 5dbfd450). Each round starts from the shipped weights;
-# a further round takes another TRAIN_SEED (its own sample order and output folder).
+# The shipped checkpoint's run (f61451e9, from 5dbfd450). A round starts from INIT (the shipped weights unless
+# told otherwise); a further round takes another TRAIN_SEED (its own sample order and output folder).
 TRAIN_MINUTES ?= 45
 TRAIN_SEED ?= 7
+INIT ?= model/checkpoints/default
 HELDOUT_DATA ?= datasets/heldout_v5
 BUILD := OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0
 dataset: setup
@@ -57,7 +58,7 @@ dataset: setup
 # Fine-tunes the previous checkpoint on objects and scenes, with 1-2 fused views per cloud (the evaluator posts one).
 train: setup-dev
 	OMP_NUM_THREADS=1 $(VENV)/bin/torchrun --standalone --nproc_per_node 2 -m model.train --data $(DATA) --out runs/mixed_seed$(TRAIN_SEED) \
-		--init model/checkpoints/default --max-minutes $(TRAIN_MINUTES) --epochs 10000 --samples-per-epoch 512 --batch-size 8 \
+		--init $(INIT) --max-minutes $(TRAIN_MINUTES) --epochs 10000 --samples-per-epoch 512 --batch-size 8 \
 		--lr 2e-4 --views 2 --min-views 1 --val-max 40 --threads 1 --seed $(TRAIN_SEED)
 
 # The card's AP tables: validation objects and scenes, then the public held-out set.

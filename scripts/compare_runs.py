@@ -14,12 +14,20 @@ the denominator) of those paired trials.
 pools more pairs (the same two checkpoints on other seeds, say) into one comparison: each pair is
 paired on its own, and its keys are numbered by pair (0:clutter/0007, 1:clutter/0007) since the same
 key under another seed is another trial.
+
+    python scripts/compare_runs.py BASE11/val CAND11/val --pair ... --rule
+
+also judges B against A by the choice rule a candidate checkpoint must pass to replace the shipped one
+(docs/results-history.md): over the paired clutter scenes, a one-sided sign test on the scenes one side
+completed and the other did not must not show B worse (p >= RULE_P), and B's grasp success must not be
+more than RULE_GRASP_POINTS below A's.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -62,6 +70,26 @@ def compare(a: dict[str, dict], b: dict[str, dict], summarize) -> dict:
     }
 
 
+# The choice rule (docs/results-history.md): fixed before the candidates it judges were measured.
+RULE_P = 0.1
+RULE_GRASP_POINTS = 1.0
+
+
+def sign_test(wins_a: int, wins_b: int) -> float:
+    """One-sided exact sign test: the chance that A wins at least wins_a of the wins_a + wins_b scenes
+    the two split, if each side were as likely to win each one (ties carry no information and drop out)."""
+    n = wins_a + wins_b
+    return sum(math.comb(n, k) for k in range(wins_a, n + 1)) / 2**n
+
+
+def choice_rule(clutter: dict) -> dict:
+    """Whether B may replace A: not shown worse in completion, and grasp success not much lower."""
+    p = sign_test(len(clutter["won_by_a"]), len(clutter["won_by_b"]))
+    grasp = [clutter[x]["grasp_success"] for x in "ab"]
+    points = 100 * (grasp[1]["rate"] - grasp[0]["rate"])
+    return {"p_b_worse": p, "grasp_points_b_minus_a": points, "passes": p >= RULE_P and points >= -RULE_GRASP_POINTS}
+
+
 def rate(r: dict) -> str:
     return str(Rate(r["successes"], r["trials"])) if r["trials"] else "-"
 
@@ -79,6 +107,7 @@ def main(argv=None) -> int:
         metavar=("A2", "B2"),
         help="another pair of folders pooled with the first (repeatable)",
     )
+    ap.add_argument("--rule", action="store_true", help="judge B against A by the choice rule (clutter scenes)")
     ap.add_argument("--json", action="store_true", help="print the comparison as JSON")
     args = ap.parse_args(argv)
     pairs = [(args.a, args.b), *map(tuple, args.pair)]
@@ -86,6 +115,11 @@ def main(argv=None) -> int:
         name: compare(*pooled(pairs, name), task.summarize) for name, task in (("single", single), ("clutter", clutter))
     }
     s, c = out["single"], out["clutter"]
+    if args.rule:
+        if not c["paired"]:
+            print("error: --rule judges clutter scenes, and the folders share none", file=sys.stderr)
+            return 1
+        out["rule"] = choice_rule(c)
     if args.json:
         print(json.dumps(out, indent=1))
     elif s["paired"] or c["paired"]:
@@ -106,6 +140,13 @@ def main(argv=None) -> int:
                     f"  {name.upper()}: completion {rate(t['completion'])}, grasp success {rate(t['grasp_success'])}, "
                     f"cleared {100 * t['percent_cleared']:.1f}%; {t['errors']} errors; failed attempts {failed}"
                 )
+        if args.rule:
+            r = out["rule"]
+            print(
+                f"choice rule: sign test p(B worse) = {r['p_b_worse']:.3f} (needs >= {RULE_P}), grasp success "
+                f"B - A = {r['grasp_points_b_minus_a']:+.1f} points (needs >= -{RULE_GRASP_POINTS}): "
+                + ("B may replace A" if r["passes"] else "B does not replace A")
+            )
     if not (s["paired"] or c["paired"]):
         print("the two folders share no single or clutter trial (other seeds, objects or tasks?)", file=sys.stderr)
         return 1

@@ -107,3 +107,55 @@ def test_a_folder_without_trials_is_named(tmp_path):
         text=True,
     )
     assert res.returncode == 1 and "empty: no trials.jsonl" in res.stderr
+
+
+def rule(a: Path, b: Path) -> dict:
+    res = subprocess.run(
+        [sys.executable, str(REPO / "scripts" / "compare_runs.py"), str(a), str(b), "--rule", "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return json.loads(res.stdout)["rule"]
+
+
+def test_sign_test_is_the_exact_binomial_tail():
+    sys.path.insert(0, str(REPO / "scripts"))
+    from compare_runs import sign_test
+
+    assert sign_test(0, 0) == 1.0
+    assert sign_test(3, 0) == 1 / 8  # A won all three split scenes: 1 chance in 8 under a fair coin
+    assert abs(sign_test(7, 3) - 176 / 1024) < 1e-12  # P(X >= 7), X ~ Bin(10, 1/2)
+    assert sign_test(3, 7) > 0.9
+
+
+def split_scenes(folder: Path, shared: int, base: bool, lost_grasps: int) -> Path:
+    """`shared` scenes both sides clear with three grasps, then four the base completes and the candidate
+    does not (it fails `lost_grasps` times on the last object), then one the candidate completes and the
+    base does not (one failed grasp)."""
+    store = ResultsStore(folder)
+    for i in range(shared):
+        store.append(scene(i, [True, True, True]))
+    for i in range(shared, shared + 4):
+        store.append(scene(i, [True, True, True] if base else [True, True] + [False] * lost_grasps))
+    store.append(scene(shared + 4, [True, True, False] if base else [True, True, True]))
+    return folder
+
+
+def test_choice_rule_rejects_a_candidate_shown_worse_or_with_lower_grasp_success(tmp_path):
+    a, b = ResultsStore(tmp_path / "a"), ResultsStore(tmp_path / "b")
+    for i in range(6):  # six scenes the base completes and the candidate does not: p = 1/64
+        a.append(scene(i, [True, True, True]))
+        b.append(scene(i, [True, True, False, False, False]))
+    r = rule(tmp_path / "a", tmp_path / "b")
+    assert r["p_b_worse"] == 1 / 64 and not r["passes"]
+
+    # Four scenes against one (p = P(X >= 4), X ~ Bin(5, 1/2) = 6/32) is not shown worse. Over 100 shared
+    # scenes, one failed grasp in each lost scene is 311/315 against 314/315, 0.95 points lower: passes.
+    r = rule(split_scenes(tmp_path / "c", 100, True, 1), split_scenes(tmp_path / "d", 100, False, 1))
+    assert abs(r["p_b_worse"] - 6 / 32) < 1e-12
+    assert -1 < r["grasp_points_b_minus_a"] < -0.9 and r["passes"]
+    # The same split with three failed grasps in each lost scene: 311/323 against 314/315, 3.4 points lower.
+    r = rule(split_scenes(tmp_path / "e", 100, True, 3), split_scenes(tmp_path / "f", 100, False, 3))
+    assert abs(r["p_b_worse"] - 6 / 32) < 1e-12
+    assert r["grasp_points_b_minus_a"] < -3 and not r["passes"]

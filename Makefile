@@ -23,27 +23,29 @@ $(VENV)/.stamp-%: pyproject.toml
 	touch $@
 
 # The dataset and the model (README "Rebuilding"); every one of them resumes when rerun.
-# The training set of the shipped checkpoint, built in three steps into one folder: 150 random_urdfs + 150
+# The training set of the shipped checkpoint, built in four steps into one folder: 150 random_urdfs + 150
 # generated household shapes (each split 4:1), labeller v5 (physics-judged), 200 clutter scenes of them in
 # the tray (what was datasets/mixed_v5); grown to 350 household shapes and 1,000 scenes; then 120 tins and
-# 1,400 scenes. A scene draws from the objects built so far, so fewer steps with the final counts would give
-# other scenes. (Earlier training sets: mixed_v7 stops after the second step, DATA=datasets/mixed_v7
-# TIN_SCENES=0; mixed_v6 after the second with GROWN_SCENES=600. Their scenes are v8's first.)
-DATA ?= datasets/mixed_v8
+# 1,400 scenes; then 60 mugs and 1,800 scenes. A scene draws from the objects built so far, so fewer steps
+# with the final counts would give other scenes. (Earlier training sets: mixed_v8 stops after the third
+# step, DATA=datasets/mixed_v8 MUG_SCENES=0; mixed_v7 after the second, also TIN_SCENES=0; mixed_v6 after the
+# second with GROWN_SCENES=600. Their scenes are v9's first.)
+DATA ?= datasets/mixed_v9
 OBJECTS ?= random_urdfs:150+household:150
 SCENES ?= 200
 GROWN_OBJECTS ?= random_urdfs:150+household:350
 GROWN_SCENES ?= 1000
 TIN_OBJECTS ?= $(GROWN_OBJECTS)+household:120:0:tin
 TIN_SCENES ?= 1400
-# A fourth step, off unless MUG_SCENES is set: datasets/mixed_v9, v8 grown by 60 generated mugs and 400 scenes
-# (make dataset DATA=datasets/mixed_v9 MUG_SCENES=1800; the training set of the next round, not yet shipped).
 MUG_OBJECTS ?= $(TIN_OBJECTS)+household:60:0:mug
-MUG_SCENES ?= 0
-# The shipped checkpoint's run (f61451e9, from 5dbfd450). A round starts from INIT (the shipped weights unless
-# told otherwise); a further round takes another TRAIN_SEED (its own sample order and output folder).
-TRAIN_MINUTES ?= 45
-TRAIN_SEED ?= 7
+MUG_SCENES ?= 1800
+# The shipped checkpoint is two 50-minute rounds on datasets/mixed_v9 from f61451e9 (its files are in git at
+# 1ea5d3e:model/checkpoints/default): make train TRAIN_SEED=8 INIT=DIR_OF_F61451E9, then make train
+# TRAIN_SEED=9 INIT=runs/mixed_seed8/last. A round starts from
+# INIT (the shipped weights unless told otherwise); a further round takes another TRAIN_SEED (its own
+# sample order and output folder).
+TRAIN_MINUTES ?= 50
+TRAIN_SEED ?= 9
 INIT ?= model/checkpoints/default
 HELDOUT_DATA ?= datasets/heldout_v5
 BUILD := OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0

@@ -1,6 +1,6 @@
 """Validation AP of checkpoints: the model card's tables (the shape of the paper's Tables 3-5).
 
-    python -m model.evaluate --checkpoint model/checkpoints/default --data datasets/mixed_v8 [--write] [--key heldout]
+    python -m model.evaluate --checkpoint model/checkpoints/default --data datasets/mixed_v9 [--write] [--key heldout]
 
 AP_H / AP_E (model.metrics) over the validation objects' fixed clouds (cloud 0 of
 model.data.object_cloud, the evaluator's `ap` task draws the same) through the Detector, top 10

@@ -157,7 +157,7 @@ PLATE_THICKNESS = 0.0045  # m
 def plate_scene() -> np.ndarray:
     """A 5 x 4.5 cm plate, 4.5 mm thick, on a 30 x 30 cm table: the shipped model centres the hand on it, where
     the fingertips dip into the table, so the collision check leaves no grasp and the service backs off.
-    The thickness matters: at 5 mm f61451e9 finds grasps clear of the table (5dbfd450 did not), and at 4 mm
+    The thickness matters: at 5 mm f61451e9 found grasps clear of the table (5dbfd450 did not), and at 4 mm
     the cloud reads as planar (service.sanity), so a new checkpoint may need it retuned."""
     import numpy as np
 

@@ -136,20 +136,22 @@ def test_workspace_crop(http):
 
 
 def test_collision_check_drops_exactly_the_colliding_grasps(http):
-    # Detector walks the NMS-ranked grasps and keeps the first top_k whose gripper holds no point.
-    candidates = as_grasps(detect(http, top_k=100))
-    collides = gripper_collides(CLOUD, candidates, DEFAULT_GRIPPER)
+    # Detector walks the NMS-ranked grasps and keeps the first top_k whose gripper holds no point. Which
+    # box scene puts colliding grasps among the 100 best depends on the model (03d6e4a1's: seed 1, 4096 points).
+    cloud = box_scene(4096, seed=1)
+    candidates = as_grasps(detect(http, cloud, top_k=100))
+    collides = gripper_collides(cloud, candidates, DEFAULT_GRIPPER)
     assert collides.any(), "the scene should make some of the 100 best candidates hit the table or the box"
     # top_k reaches past the first colliding candidate (how far down it ranks depends on the model), so the
     # walk must skip it
     free = np.flatnonzero(~collides)
     top_k = int((free < np.flatnonzero(collides)[0]).sum()) + 5
     assert len(free) >= top_k, "too few free candidates among the 100 best"
-    checked = as_grasps(detect(http, top_k=top_k, collision_check=True))
+    checked = as_grasps(detect(http, cloud, top_k=top_k, collision_check=True))
     expected = candidates[free[:top_k]]
     assert len(checked) == top_k
     np.testing.assert_allclose(checked.position, expected.position, atol=1e-9)
-    assert not gripper_collides(CLOUD, checked, DEFAULT_GRIPPER).any()
+    assert not gripper_collides(cloud, checked, DEFAULT_GRIPPER).any()
 
 
 def test_a_keep_out_box_drops_exactly_the_grasps_that_would_close_on_a_bin_wall(http):

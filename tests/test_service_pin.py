@@ -6,7 +6,8 @@ restructured for issues 11 and 14) and recomputed, unchanged code, for the shipp
 d2f2f3b8 (the fine-tune on household shapes and clutter scenes), 81e47603 (its fine-tune on
 mixed_v6 with 1-2 views per cloud), 985116ef (its fine-tune on mixed_v6 with version-2 scene
 labels), c9c7d11f (a second such round, another seed), 5dbfd450 (a third, on mixed_v7's 1,000
-scenes) and f61451e9 (a fourth, on mixed_v8: the tins and 1,400 scenes). They move, on purpose, only when
+scenes), f61451e9 (a fourth, on mixed_v8: the tins and 1,400 scenes) and 03d6e4a1 (two rounds on
+mixed_v9: the mugs and 1,800 scenes). They move, on purpose, only when
 the model changes (retraining, a new shipped checkpoint) or when the clouds change (the box scene
 in conftest, other world changes); then recompute them with `PIN_PRINT=1 pytest -s` on this file
 and say why in the commit. Any other change that moves them changed the results.
@@ -46,11 +47,11 @@ CASES = [
 ]
 
 PINS = {
-    "default": "07075e6bb61eb9a87a3a4a6d41b9f6893388ed8d9282069ff96a641c744c71c0",
-    "collision": "863668ee5fb7168c9e4723724fc3defa5162e868270033b541f9de304be6a176",
-    "crop": "fec278c360ce686e53c66e2dec8e83581f3808de13397181e2402802efd94e05",
-    "max_opening": "6d82609e3ba2cbe7508fe4a92a3f35049d43d1004e6374a1c94dd5c83756efbb",
-    "everything": "eb60d6dfc38537d15b9fe372f0b60ccae866b573549a72bb348e688d95ec69d9",
+    "default": "d8ad781d8b52071b555fe5f2f1824fcf862f6506a7b345442d155888938f6386",
+    "collision": "11ffafd0fbfa2cae6c73783b306b5d49565f8f49233d8180fa9a8e02bca4fc5d",
+    "crop": "e6b609f83e2f5a73086515c30d12f5e1d6a750ae077b83fac3eb18d211c6a450",
+    "max_opening": "73d395f55972a13c6a0ffa669a8ca46858ff8a3e90e7382dc9ec115f7d8eaff8",
+    "everything": "1f8215ee9d256e8987c10ac4200bbcde958b39a032f299f84adf11810e71d49d",
 }
 
 

@@ -41,9 +41,8 @@ MUG_OBJECTS ?= $(TIN_OBJECTS)+household:60:0:mug
 MUG_SCENES ?= 1800
 # The shipped checkpoint is two 50-minute rounds on datasets/mixed_v9 from f61451e9 (its files are in git at
 # 1ea5d3e:model/checkpoints/default): make train TRAIN_SEED=8 INIT=DIR_OF_F61451E9, then make train
-# TRAIN_SEED=9 INIT=runs/mixed_seed8/last. A round starts from
-# INIT (the shipped weights unless told otherwise); a further round takes another TRAIN_SEED (its own
-# sample order and output folder).
+# TRAIN_SEED=9 INIT=runs/mixed_seed8/last. A round starts from INIT (the shipped weights unless told
+# otherwise); a further round takes another TRAIN_SEED (its own sample order and output folder).
 TRAIN_MINUTES ?= 50
 TRAIN_SEED ?= 9
 INIT ?= model/checkpoints/default

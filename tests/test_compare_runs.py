@@ -119,8 +119,8 @@ def rule(a: Path, b: Path) -> dict:
     return json.loads(res.stdout)["rule"]
 
 
-def test_sign_test_is_the_exact_binomial_tail():
-    sys.path.insert(0, str(REPO / "scripts"))
+def test_sign_test_is_the_exact_binomial_tail(monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "scripts"))
     from compare_runs import sign_test
 
     assert sign_test(0, 0) == 1.0

@@ -19,8 +19,10 @@ key under another seed is another trial.
 
 also judges B against A by the choice rule a candidate checkpoint must pass to replace the shipped one
 (docs/results-history.md): over the paired clutter scenes, a one-sided sign test on the scenes one side
-completed and the other did not must not show B worse (p >= RULE_P), and B's grasp success must not be
-more than RULE_GRASP_POINTS below A's.
+completed and the other did not must not show B worse (p >= RULE_P), neither pooled nor in any one part,
+and B's grasp success must not be more than RULE_GRASP_POINTS below A's. A part is an object set: the
+pairs whose folders share a name (val, household, as scripts/headline.sh names them), so a candidate
+cannot pass by trading one set's scenes for another's.
 """
 
 from __future__ import annotations
@@ -82,12 +84,25 @@ def sign_test(wins_a: int, wins_b: int) -> float:
     return sum(math.comb(n, k) for k in range(wins_a, n + 1)) / 2**n
 
 
-def choice_rule(clutter: dict) -> dict:
-    """Whether B may replace A: not shown worse in completion, and grasp success not much lower."""
+def part_name(folder_a: Path, folder_b: Path) -> str:
+    """The object set a pair of folders holds, read off their shared name (runs/X/s11/val: val)."""
+    if folder_a.name != folder_b.name:
+        raise SystemExit(
+            f"error: --rule groups pairs into parts by folder name, and {folder_a} and {folder_b} differ "
+            "(name both folders of a pair after the object set they ran)"
+        )
+    return folder_a.name
+
+
+def choice_rule(clutter: dict, parts: dict[str, dict]) -> dict:
+    """Whether B may replace A: not shown worse in completion, pooled or in any part (`parts`: each object
+    set's own paired clutter comparison), and pooled grasp success not much lower."""
     p = sign_test(len(clutter["won_by_a"]), len(clutter["won_by_b"]))
+    part_p = {name: sign_test(len(c["won_by_a"]), len(c["won_by_b"])) for name, c in parts.items()}
     grasp = [clutter[x]["grasp_success"] for x in "ab"]
     points = 100 * (grasp[1]["rate"] - grasp[0]["rate"])
-    return {"p_b_worse": p, "grasp_points_b_minus_a": points, "passes": p >= RULE_P and points >= -RULE_GRASP_POINTS}
+    passes = p >= RULE_P and all(q >= RULE_P for q in part_p.values()) and points >= -RULE_GRASP_POINTS
+    return {"p_b_worse": p, "part_p_b_worse": part_p, "grasp_points_b_minus_a": points, "passes": passes}
 
 
 def rate(r: dict) -> str:
@@ -119,7 +134,11 @@ def main(argv=None) -> int:
         if not c["paired"]:
             print("error: --rule judges clutter scenes, and the folders share none", file=sys.stderr)
             return 1
-        out["rule"] = choice_rule(c)
+        by_part: dict[str, list] = {}
+        for folder_a, folder_b in pairs:
+            by_part.setdefault(part_name(folder_a, folder_b), []).append((folder_a, folder_b))
+        parts = {name: compare(*pooled(ps, "clutter"), clutter.summarize) for name, ps in by_part.items()}
+        out["rule"] = choice_rule(c, parts)
     if args.json:
         print(json.dumps(out, indent=1))
     elif s["paired"] or c["paired"]:
@@ -142,10 +161,11 @@ def main(argv=None) -> int:
                 )
         if args.rule:
             r = out["rule"]
+            per_part = ", ".join(f"{name} {q:.3f}" for name, q in r["part_p_b_worse"].items())
             print(
-                f"choice rule: sign test p(B worse) = {r['p_b_worse']:.3f} (needs >= {RULE_P}), grasp success "
-                f"B - A = {r['grasp_points_b_minus_a']:+.1f} points (needs >= -{RULE_GRASP_POINTS}): "
-                + ("B may replace A" if r["passes"] else "B does not replace A")
+                f"choice rule: sign test p(B worse) = {r['p_b_worse']:.3f} pooled, {per_part} (each needs "
+                f">= {RULE_P}), grasp success B - A = {r['grasp_points_b_minus_a']:+.1f} points (needs >= "
+                f"-{RULE_GRASP_POINTS}): " + ("B may replace A" if r["passes"] else "B does not replace A")
             )
     if not (s["paired"] or c["paired"]):
         print("the two folders share no single or clutter trial (other seeds, objects or tasks?)", file=sys.stderr)

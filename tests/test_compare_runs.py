@@ -109,9 +109,10 @@ def test_a_folder_without_trials_is_named(tmp_path):
     assert res.returncode == 1 and "empty: no trials.jsonl" in res.stderr
 
 
-def rule(a: Path, b: Path) -> dict:
+def rule(a: Path, b: Path, *pairs: tuple[Path, Path]) -> dict:
+    extra = [str(f) for pair in pairs for f in ("--pair", *pair)]
     res = subprocess.run(
-        [sys.executable, str(REPO / "scripts" / "compare_runs.py"), str(a), str(b), "--rule", "--json"],
+        [sys.executable, str(REPO / "scripts" / "compare_runs.py"), str(a), str(b), *extra, "--rule", "--json"],
         capture_output=True,
         text=True,
         check=True,
@@ -143,19 +144,57 @@ def split_scenes(folder: Path, shared: int, base: bool, lost_grasps: int) -> Pat
 
 
 def test_choice_rule_rejects_a_candidate_shown_worse_or_with_lower_grasp_success(tmp_path):
-    a, b = ResultsStore(tmp_path / "a"), ResultsStore(tmp_path / "b")
+    a, b = ResultsStore(tmp_path / "a" / "val"), ResultsStore(tmp_path / "b" / "val")
     for i in range(6):  # six scenes the base completes and the candidate does not: p = 1/64
         a.append(scene(i, [True, True, True]))
         b.append(scene(i, [True, True, False, False, False]))
-    r = rule(tmp_path / "a", tmp_path / "b")
+    r = rule(tmp_path / "a" / "val", tmp_path / "b" / "val")
     assert r["p_b_worse"] == 1 / 64 and not r["passes"]
 
     # Four scenes against one (p = P(X >= 4), X ~ Bin(5, 1/2) = 6/32) is not shown worse. Over 100 shared
     # scenes, one failed grasp in each lost scene is 311/315 against 314/315, 0.95 points lower: passes.
-    r = rule(split_scenes(tmp_path / "c", 100, True, 1), split_scenes(tmp_path / "d", 100, False, 1))
+    r = rule(split_scenes(tmp_path / "c" / "val", 100, True, 1), split_scenes(tmp_path / "d" / "val", 100, False, 1))
     assert abs(r["p_b_worse"] - 6 / 32) < 1e-12
     assert -1 < r["grasp_points_b_minus_a"] < -0.9 and r["passes"]
     # The same split with three failed grasps in each lost scene: 311/323 against 314/315, 3.4 points lower.
-    r = rule(split_scenes(tmp_path / "e", 100, True, 3), split_scenes(tmp_path / "f", 100, False, 3))
+    r = rule(split_scenes(tmp_path / "e" / "val", 100, True, 3), split_scenes(tmp_path / "f" / "val", 100, False, 3))
     assert abs(r["p_b_worse"] - 6 / 32) < 1e-12
     assert r["grasp_points_b_minus_a"] < -3 and not r["passes"]
+
+
+def test_choice_rule_rejects_a_candidate_shown_worse_on_one_object_set_even_when_the_pool_is_even(tmp_path):
+    """A trade: the candidate loses six validation scenes and wins six household ones. Pooled, the split is
+    even (p = 0.61); the validation part alone shows it worse (p = 1/64), and that is enough to fail."""
+    folders = {(side, part): tmp_path / side / part for side in ("base", "cand") for part in ("val", "household")}
+    base_val, cand_val, base_house, cand_house = (
+        ResultsStore(folders[k])
+        for k in (("base", "val"), ("cand", "val"), ("base", "household"), ("cand", "household"))
+    )
+    for i in range(6):
+        base_val.append(scene(i, [True, True, True]))
+        cand_val.append(scene(i, [True, True, False, False, False]))
+        base_house.append(scene(i, [True, True, False, False, False]))
+        cand_house.append(scene(i, [True, True, True]))
+    r = rule(
+        folders["base", "val"], folders["cand", "val"], (folders["base", "household"], folders["cand", "household"])
+    )
+    assert abs(r["p_b_worse"] - 2510 / 4096) < 1e-12  # P(X >= 6), X ~ Bin(12, 1/2)
+    assert r["part_p_b_worse"] == {"val": 1 / 64, "household": 1.0}
+    assert r["grasp_points_b_minus_a"] == 0 and not r["passes"]
+
+
+def test_choice_rule_names_a_pair_whose_folders_name_different_object_sets(tmp_path):
+    ResultsStore(tmp_path / "base" / "val").append(scene(0, [True, True, True]))
+    ResultsStore(tmp_path / "cand" / "household").append(scene(0, [True, True, True]))
+    res = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "scripts" / "compare_runs.py"),
+            str(tmp_path / "base" / "val"),
+            str(tmp_path / "cand" / "household"),
+            "--rule",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 1 and "groups pairs into parts by folder name" in res.stderr

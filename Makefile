@@ -45,6 +45,7 @@ MUG_SCENES ?= 1800
 # otherwise); a further round takes another TRAIN_SEED (its own sample order and output folder).
 TRAIN_MINUTES ?= 50
 TRAIN_SEED ?= 9
+TRAIN_LR ?= 2e-4
 INIT ?= model/checkpoints/default
 HELDOUT_DATA ?= datasets/heldout_v5
 BUILD := OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0
@@ -60,7 +61,7 @@ dataset: setup
 train: setup-dev
 	OMP_NUM_THREADS=1 $(VENV)/bin/torchrun --standalone --nproc_per_node 2 -m model.train --data $(DATA) --out runs/mixed_seed$(TRAIN_SEED) \
 		--init $(INIT) --max-minutes $(TRAIN_MINUTES) --epochs 10000 --samples-per-epoch 512 --batch-size 8 \
-		--lr 2e-4 --views 2 --min-views 1 --val-max 40 --threads 1 --seed $(TRAIN_SEED)
+		--lr $(TRAIN_LR) --views 2 --min-views 1 --val-max 40 --threads 1 --seed $(TRAIN_SEED)
 
 # The card's AP tables: validation objects and scenes, then the public held-out set.
 evaluate: setup-dev

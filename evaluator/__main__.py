@@ -133,6 +133,13 @@ def _protocol(p):
         "as a robot that knows its bin would ask; --no-clear-environment leaves that to chance (the protocol "
         "before 2026-12-17)",
     )
+    p.add_argument(
+        "--camera-position",
+        action="store_true",
+        help="post the camera's position with each cloud, so that the service also drops grasps whose fingers "
+        "sweep through space just behind a surface the camera saw (its camera_position: where a hidden "
+        "neighbour may be); recorded in run.json, not part of protocol 3's headline figures",
+    )
 
 
 def _ap(p):

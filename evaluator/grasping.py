@@ -70,6 +70,7 @@ def worker_context(config: dict) -> dict:
         "top_k": config["top_k"],
         "clear_environment": bool(config.get("clear_environment", False)),
         "clearance": float(config.get("clearance", CLEARANCE)),
+        "camera_position": bool(config.get("camera_position", False)),
         "min_points": int(info.get("min_points", 1)),
         "images": Path(config["out"]) / "images",
     }
@@ -171,9 +172,13 @@ class Attempt:
 
 def protocol_params(args) -> dict:
     """The run parameters of how an attempt asks for and filters grasps, so a folder never mixes two ways:
-    PROTOCOL (folders without it were run before protocol 2), --clear-environment and --clearance."""
+    PROTOCOL (folders without it were run before protocol 2), --clear-environment, --clearance and
+    --camera-position."""
     clearance = CLEARANCE if getattr(args, "clearance", None) is None else float(args.clearance)
-    return {"protocol": PROTOCOL, "clear_environment": bool(args.clear_environment), "clearance": clearance}
+    params = {"protocol": PROTOCOL, "clear_environment": bool(args.clear_environment), "clearance": clearance}
+    if getattr(args, "camera_position", False):  # only when on, so folders made without it still resume
+        params["camera_position"] = True
+    return params
 
 
 def detect_options(sc, clear_environment: bool, clearance: float = CLEARANCE) -> dict:
@@ -228,13 +233,19 @@ def attempt(ctx: dict, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int,
     if len(objects) < min_points:
         return nothing_executed("too_few_points")
     cloud = np.concatenate([objects, table])
-    det = client.detect(cloud, top_k=top_k, **detect_options(sc, ctx["clear_environment"], ctx["clearance"]))
-    out.timings["detect_s"].append(det.latency_s)
+    camera_position = {"camera_position": camera_pose[:3, 3].tolist()} if ctx["camera_position"] else {}
+
+    def ask(clearance: float):
+        options = detect_options(sc, ctx["clear_environment"], clearance) | camera_position
+        det = client.detect(cloud, top_k=top_k, **options)
+        out.timings["detect_s"].append(det.latency_s)
+        return det
+
+    det = ask(ctx["clearance"])
     if ctx["clearance"] > COLLISION_MARGIN and not kept_clearance(det):
         # Nothing keeps the clearance (a flat object: the fingertips reach the table): rather than a grasp backed
         # off farther, which holds less of the object, one with the approach test's own margin.
-        det = client.detect(cloud, top_k=top_k, **detect_options(sc, ctx["clear_environment"], COLLISION_MARGIN))
-        out.timings["detect_s"].append(det.latency_s)
+        det = ask(COLLISION_MARGIN)
     g = det.grasps
     out.cloud, out.grasps = cloud, g
     out.n_grasps = len(g)

@@ -15,7 +15,9 @@ then select, as VGN does):
    the whole posted cloud (also outside the workspace) are dropped, and with `keep_out` boxes
    those whose open fingers hold a posted point inside one; when no candidate
    passes the collision check, the candidates moved back along their approach by 1, 2, then 3 cm
-   are tried (`_backed_off`, Detection.backed_off); the first top_k survivors,
+   are tried (`_backed_off`, Detection.backed_off); with camera_position, those whose fingers sweep
+   through space just behind a surface the camera saw, where a hidden neighbour may be (model.occlusion);
+   the first top_k survivors,
    with their widths. Everything but the network's output is undone on the grasps, which come
    back in the frame of the input points.
 """
@@ -37,6 +39,7 @@ from .geometry import SAME_GRASP_ANGLE_DEG, SAME_GRASP_DISTANCE, Grasps
 from .gripper import CloudIndex, GripperSpec, body_reach, held_counts, required_opening
 from .network import GDN
 from .nms import GreedyNMS, best_first, nms_indices
+from .occlusion import MAX_OCCLUSION_DEPTH, OCCLUSION_DEPTH, SURFACE_THICKNESS, OcclusionMap
 
 log = logging.getLogger(__name__)
 
@@ -261,6 +264,8 @@ class Detector:
         max_collision_tests: int | None = None,
         nms_distance: float = SAME_GRASP_DISTANCE,
         nms_angle_deg: float = SAME_GRASP_ANGLE_DEG,
+        camera_position=None,
+        occlusion_depth: float = OCCLUSION_DEPTH,
     ) -> None:
         """Raise DetectorInputError for the first bad argument, exactly as detect_batch would, without
         running the network (a server checks a request before it queues for a worker)."""
@@ -271,6 +276,19 @@ class Detector:
             raise DetectorInputError(f"at most {MAX_KEEP_OUT_BOXES} keep_out boxes, got {len(keep_out)}", "keep_out")
         for k, box in enumerate(keep_out):
             check_box(box, f"keep_out box {k}: lower corner {{}} exceeds upper corner {{}}", "keep_out")
+        if camera_position is not None:
+            camera = np.asarray(camera_position, dtype=np.float64)
+            if camera.shape != (3,) or not np.all(np.abs(camera) <= MAX_ABS_COORDINATE):
+                raise DetectorInputError(
+                    f"camera_position must be 3 finite coordinates (m) within ±{MAX_ABS_COORDINATE:g}, "
+                    f"got {camera_position!r}",
+                    "camera_position",
+                )
+        if not (np.isfinite(occlusion_depth) and SURFACE_THICKNESS < occlusion_depth <= MAX_OCCLUSION_DEPTH):
+            raise DetectorInputError(
+                f"occlusion_depth must lie in ({SURFACE_THICKNESS}, {MAX_OCCLUSION_DEPTH}] m, got {occlusion_depth!r}",
+                "occlusion_depth",
+            )
         if not (np.isfinite(collision_margin) and 0 <= collision_margin <= MAX_COLLISION_MARGIN):
             raise DetectorInputError(
                 f"collision_margin must lie in [0, {MAX_COLLISION_MARGIN}] m, got {collision_margin!r}",
@@ -316,6 +334,8 @@ class Detector:
         max_collision_tests: int | None = None,
         nms_distance: float = SAME_GRASP_DISTANCE,
         nms_angle_deg: float = SAME_GRASP_ANGLE_DEG,
+        camera_position=None,
+        occlusion_depth: float = OCCLUSION_DEPTH,
     ) -> list[Detection]:
         """Grasps for each cloud, best first, in its own frame; one call for all clouds (as fast per cloud
         as single calls: the network takes NETWORK_CHUNK of them per pass).
@@ -328,6 +348,10 @@ class Detector:
         keep_out: (lower corner, upper corner) boxes of fixtures, such as a bin's walls and the table: drop
             grasps whose closing region (at that opening) holds a posted point in one, so the fingers never
             close on a fixture. Independent of the crop (the network may still see them).
+        camera_position: where the camera that saw the clouds was (input frame). Drop grasps whose open
+            fingers, on their straight way in from the pre-grasp pose, pass through space from
+            SURFACE_THICKNESS to occlusion_depth (m) behind the first surface seen along a line of sight
+            (model.occlusion): the camera could not see what is there. Its cost is per grasp, not per point.
         max_collision_tests: a bound on the point-in-gripper tests per cloud (points × grasps
             checked, by either test); a cloud whose top_k grasps alone would exceed it is refused,
             and the search for free grasps stops when it is spent.
@@ -347,6 +371,8 @@ class Detector:
             max_collision_tests=max_collision_tests,
             nms_distance=nms_distance,
             nms_angle_deg=nms_angle_deg,
+            camera_position=camera_position,
+            occlusion_depth=occlusion_depth,
         )
         top_k = int(top_k)
         rot = rotation_to_z(up)
@@ -389,10 +415,15 @@ class Detector:
                 cloud = checked[i] if collision_check else None
                 selection = (cand, prepared[i], to_input, cloud, fixtures[i], top_k, max_opening, collision_budget)
                 selection += (nms_distance, nms_angle_deg)
-                grasps[i], seconds = self._select(*selection, margin=collision_margin)
+                unseen = None  # the whole posted cloud occludes, the points outside the workspace too
+                if camera_position is not None:
+                    unseen = (OcclusionMap(checked[i], camera_position), occlusion_depth)
+                grasps[i], seconds = self._select(*selection, margin=collision_margin, unseen=unseen)
                 collision_s += seconds
                 if collision_check and len(grasps[i]) == 0:
-                    grasps[i], seconds, backed_off[i] = self._backed_off(*selection, margin=collision_margin)
+                    grasps[i], seconds, backed_off[i] = self._backed_off(
+                        *selection, margin=collision_margin, unseen=unseen
+                    )
                     collision_s += seconds
         # Every detection of a batch reports the batch's times.
         timings = {
@@ -413,7 +444,9 @@ class Detector:
             for i in range(len(clouds))
         ]
 
-    def _backed_off(self, cand: Grasps, net_points: np.ndarray, to_input, cloud, fixtures, top_k, *options, margin=0.0):
+    def _backed_off(
+        self, cand: Grasps, net_points: np.ndarray, to_input, cloud, fixtures, top_k, *options, margin=0.0, unseen=None
+    ):
         """When no candidate's open hand is clear of the cloud: (grasps, seconds, the distance they were moved).
         The MAX_SEARCH best candidates, moved back along their approach by each of BACKOFF_STEPS in turn, through
         the same selection (the steps share one more collision budget) with those that no longer hold
@@ -438,6 +471,7 @@ class Detector:
                 *nms,
                 margin=margin,
                 min_held=MIN_HELD_POINTS,
+                unseen=unseen,
             )
             seconds += t
             if len(kept):
@@ -458,6 +492,7 @@ class Detector:
         nms_angle_deg,
         margin: float = 0.0,
         min_held: int = 0,
+        unseen: tuple[OcclusionMap, float] | None = None,
     ) -> tuple[Grasps, float]:
         """The first top_k candidates, best first, that pass the filters and survive NMS, in the
         input frame with their widths; and the seconds spent on collision tests.
@@ -465,8 +500,9 @@ class Detector:
         Order: max_opening, and min_held (at least that many of `net_points` between the fingers at full opening),
         drop candidates before NMS (a grasp too wide for the hand, or holding nothing, suppresses
         nothing); NMS; then the tests on the survivors: collision (`cloud` is the whole posted
-        cloud, or None for no test) and closing region (`fixtures`: the points in the
-        keep-out boxes, or None for no test). Greedy NMS fed in score order keeps exactly what full NMS
+        cloud, or None for no test), closing region (`fixtures`: the points in the
+        keep-out boxes, or None for no test) and unseen space (`unseen`: the occlusion map and depth,
+        or None for no test). Greedy NMS fed in score order keeps exactly what full NMS
         keeps, so the candidates go through the filters a block at a time, and the search stops
         as soon as top_k pass: no over-fetch factor, no fewer than top_k when that many pass among
         the MAX_SEARCH best, and no work on the candidates after the last one needed.
@@ -480,7 +516,7 @@ class Detector:
             log.warning("dropped %d non-finite grasp candidates from the network", int((~finite).sum()))
             cand = cand[np.flatnonzero(finite)]
         tests = [c for c in (cloud, fixtures) if c is not None]
-        if max_opening is None and not tests and not min_held:
+        if max_opening is None and not tests and unseen is None and not min_held:
             kept = cand[nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)]
             kept.width = required_opening(net_points, kept, self.gripper, WIDTH_MARGIN)
             return kept.transformed(*to_input), 0.0
@@ -502,7 +538,7 @@ class Detector:
                 block = block[width[block] <= max_opening]
             if min_held:  # the network's points between the open fingers, a block at a time as the search needs
                 block = block[held_counts(net_points, ranked[block], self.gripper) >= min_held]
-            if not tests:  # every survivor is kept: the search ends with the top_k-th
+            if not tests and unseen is None:  # every survivor is kept: the search ends with the top_k-th
                 survivors = block[nms.keep(ranked.position[block], ranked.rotation[block], top_k - len(kept))]
                 kept.extend(survivors.tolist())
                 continue
@@ -525,6 +561,8 @@ class Detector:
                 hits |= body.collides(in_input[todo], self.gripper, opening=opening, margin=margin)
             if between is not None:
                 hits |= between.held(in_input[todo], self.gripper, opening=opening)
+            if unseen is not None:
+                hits |= unseen[0].swept_unseen(in_input[todo], unseen[1], self.gripper, opening)
             collision_s += time.perf_counter() - t0
             tests_left -= len(todo)
             tested += len(todo)

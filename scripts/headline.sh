@@ -9,6 +9,7 @@
 # TASKS picks single, clutter or both; choosing between checkpoints on more clutter scenes than the
 # headline's (README "Headline figures"), e.g. for SEED in 11 12 13:
 #   TASKS=clutter SETS=val SCENES=50 SEED=$SEED OUT=runs/cand/seed$SEED CHECKPOINT=DIR bash scripts/headline.sh
+# EVAL_FLAGS adds flags to every evaluator run, e.g. EVAL_FLAGS=--camera-position (README "Occlusion test").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -21,6 +22,7 @@ SCENES=${SCENES:-10}
 WORKERS=${WORKERS:-2}
 SETS=${SETS:-"val heldout household"}
 TASKS=${TASKS:-"single clutter"}
+read -r -a eval_flags <<<"${EVAL_FLAGS:-}"
 mkdir -p "$OUT"
 
 PORT=$("$PY" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
@@ -39,7 +41,7 @@ for set in $SETS; do
     *) echo "unknown set $set (val, heldout, household)" >&2; exit 2 ;;
   esac
   dir="$OUT/$set"
-  common=(--url "$URL" --out "$dir" --seed "$SEED" --workers "$WORKERS" "${objects[@]}")
+  common=(--url "$URL" --out "$dir" --seed "$SEED" --workers "$WORKERS" "${objects[@]}" "${eval_flags[@]}")
   : >"$dir.log"
   for task in $TASKS; do
     case $task in

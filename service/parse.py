@@ -43,8 +43,9 @@ from .schemas import DetectOptions, JsonOptions, QueryOptions
 JSON = "application/json"
 RAW = "application/octet-stream"
 NPY = "application/x-npy"
-# Besides the points, a DetectRequest holds at most workspace_min, workspace_max and up: arrays too.
-OPTION_ARRAYS = 3
+# Besides the points, a DetectRequest holds at most workspace_min, workspace_max, up, keep_out and
+# camera_position: arrays too.
+OPTION_ARRAYS = 5
 
 
 @dataclass(frozen=True)
@@ -442,6 +443,8 @@ def detector_kwargs(opts: DetectOptions, max_collision_tests: int) -> dict:
         "collision_margin": opts.collision_margin,
         "keep_out": opts.keep_out_boxes,
         "max_collision_tests": max_collision_tests,
+        "camera_position": opts.camera_position,
+        "occlusion_depth": opts.occlusion_depth,
     }
 
 

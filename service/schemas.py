@@ -16,6 +16,7 @@ from annotated_types import Len
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from model.detector import MAX_ABS_COORDINATE, MAX_COLLISION_MARGIN, MAX_KEEP_OUT_BOXES, MIN_UP_NORM
+from model.occlusion import MAX_OCCLUSION_DEPTH, OCCLUSION_DEPTH, SURFACE_THICKNESS
 
 from .scene import TABLE_DISTANCE, TABLE_MAX_TILT_DEG
 
@@ -91,6 +92,22 @@ class DetectOptions(BaseModel):
         "boxes. Independent of the workspace crop: the network may still see the fixtures. Shares "
         "collision_check's budget: the points tested (all posted points for collision_check, those in a box "
         "for this) × top_k. Points removed by remove_table are gone and not counted.",
+    )
+    camera_position: Vector3 | None = Field(
+        None,
+        description="Where the camera that took the cloud was (x, y, z), in the frame of the points (for the "
+        "binary forms, repeat the query parameter 3 times); for a camera-frame cloud, [0, 0, 0]. With it, grasps "
+        "whose open fingers, on their straight way in from the pre-grasp pose 5 cm behind, pass through space "
+        f"from {SURFACE_THICKNESS * 1000:g} mm to occlusion_depth behind the first surface seen along a line of "
+        "sight are dropped: the camera could not see what is there, and in clutter that is where a neighbour "
+        "hides. Directions with no posted point are not judged. Default: no such test.",
+    )
+    occlusion_depth: float = Field(
+        OCCLUSION_DEPTH,
+        gt=SURFACE_THICKNESS,
+        le=MAX_OCCLUSION_DEPTH,
+        allow_inf_nan=False,
+        description="With camera_position: how far (metres) behind a seen surface the fingers may not pass.",
     )
     max_opening: float | None = Field(
         None,

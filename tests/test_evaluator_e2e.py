@@ -176,6 +176,20 @@ def test_same_seed_same_trials_whatever_the_workers(live_server, object_dirs, tm
     assert len({r["seed"] for r in runs[0]}) == 2
 
 
+def test_camera_position_reaches_the_service_and_is_part_of_the_run(live_server, object_dirs, tmp_path):
+    clean, _ = object_dirs
+    out = tmp_path / "camera"
+    common = ["--url", live_server.url, "--out", str(out), "--seed", "5", "--workers", "1", "--objects", str(clean)]
+    res = evaluate("single", *common, "--trials", "2", "--camera-position")
+    assert res.returncode == 0, res.stderr
+    # The service took the camera's position with every cloud (a refused request would be a trial error).
+    assert all(r["outcome"] in ("success", "failure") and r["timings"]["detect_s"] for r in records(out, "single"))
+    assert json.loads((out / "run.json").read_text())["single"]["camera_position"] is True
+    # A folder run with it is not resumed without it: that would mix two ways of asking.
+    res = evaluate("single", *common, "--trials", "3")
+    assert res.returncode != 0 and "camera_position" in res.stderr
+
+
 @pytest.mark.slow
 def test_client_rides_out_503_with_retry_after(tmp_path):
     """A service with one inference slot and no queue answers 503 + Retry-After to concurrent

@@ -16,6 +16,7 @@ from model.detector import (
 from model.geometry import Grasps, rotation_distance
 from model.gripper import DEFAULT_GRIPPER, closing_region_mask, gripper_collides
 from model.network import GDN, knn, knn_dense, knn_kdtree, named_config
+from model.occlusion import OcclusionMap
 
 
 @pytest.fixture(scope="module")
@@ -165,6 +166,30 @@ def test_keep_out_boxes_drop_exactly_the_grasps_that_hold_a_point_in_one(detecto
     with pytest.raises(DetectorInputError, match=r"keep_out box 0: lower corner .* exceeds upper corner") as bad:
         detector.detect(scene, top_k=top_k, keep_out=[(keep_out[0][1], keep_out[0][0])])
     assert bad.value.field == "keep_out"
+
+
+def test_camera_position_drops_exactly_the_grasps_whose_fingers_sweep_just_behind_what_the_camera_saw(detector):
+    # The object seen from one side, and a wall behind it: much of the space around it is just behind a surface.
+    pts = cloud(seed=10)
+    rng = np.random.default_rng(2)
+    wall = np.column_stack([rng.uniform(-0.06, -0.05, 3000), rng.uniform(-0.1, 0.1, 3000), rng.uniform(0, 0.1, 3000)])
+    scene = np.concatenate([pts, wall])
+    camera = np.array([0.6, 0.1, 0.4])
+    top_k = 5
+    ranked = detector.detect(scene, top_k=400).grasps
+    unseen = OcclusionMap(scene, camera).swept_unseen(ranked)
+    assert unseen[: np.flatnonzero(~unseen)[top_k - 1]].any(), "some of the best grasps should sweep unseen space"
+    clear = detector.detect(scene, top_k=top_k, camera_position=camera)
+    np.testing.assert_allclose(clear.grasps.position, ranked[np.flatnonzero(~unseen)[:top_k]].position, atol=1e-9)
+    # A deeper band drops more; the camera and the band are checked by name.
+    deeper = OcclusionMap(scene, camera).swept_unseen(ranked, depth=0.08)
+    assert deeper.sum() > unseen.sum()
+    with pytest.raises(DetectorInputError, match="camera_position must be 3 finite coordinates") as bad:
+        detector.detect(scene, camera_position=[0.0, 0.0])
+    assert bad.value.field == "camera_position"
+    with pytest.raises(DetectorInputError, match="occlusion_depth must lie in") as bad:
+        detector.detect(scene, camera_position=camera, occlusion_depth=0.0)
+    assert bad.value.field == "occlusion_depth"
 
 
 @pytest.mark.parametrize(

@@ -15,6 +15,7 @@ from conftest import REPO, box_scene, plate_scene
 
 from model.geometry import Grasps, quaternion_to_matrix
 from model.gripper import DEFAULT_GRIPPER, closing_region_mask, gripper_collides
+from model.occlusion import OcclusionMap
 
 CLOUD = box_scene(2048, seed=0)
 
@@ -170,6 +171,36 @@ def test_a_keep_out_box_drops_exactly_the_grasps_that_would_close_on_a_bin_wall(
     # A box is 6 numbers; anything else is refused, by name.
     r = http.post("/detect", json={"points": CLOUD.tolist(), "keep_out": box[:5]})
     assert r.status_code == 422 and "keep_out" in r.text
+
+
+def test_camera_position_drops_exactly_the_grasps_whose_fingers_sweep_just_behind_what_it_saw(http):
+    # The box scene as a camera up and to the side sees it: its far faces are not posted.
+    camera = [0.35, 0.1, 0.3]
+    scene = CLOUD[(CLOUD[:, 0] > 0.0299) | (CLOUD[:, 1] > 0.0199) | (CLOUD[:, 2] > 0.0999) | (CLOUD[:, 2] == 0)]
+    top_k = 10
+    candidates = as_grasps(detect(http, scene, top_k=100))
+    unseen = OcclusionMap(scene, camera).swept_unseen(candidates)
+    assert unseen[: np.flatnonzero(~unseen)[top_k - 1]].any(), "some of the best grasps should sweep unseen space"
+    checked = detect(http, scene, top_k=top_k, camera_position=camera)
+    np.testing.assert_allclose(
+        as_grasps(checked).position, candidates[np.flatnonzero(~unseen)[:top_k]].position, atol=1e-9
+    )
+    # The binary form takes it as a repeated query parameter, with the same answer.
+    r = http.post(
+        "/detect",
+        content=scene.astype("<f4").tobytes(),
+        headers={"Content-Type": "application/octet-stream"},
+        params=[("top_k", top_k), *(("camera_position", v) for v in camera)],
+    )
+    assert r.status_code == 200, r.text
+    assert r.json()["grasps"] == checked["grasps"]
+    # Refused by name: a camera of 2 numbers, and a band no deeper than the surface itself.
+    for bad, name in (
+        ({"camera_position": camera[:2]}, "camera_position"),
+        ({"occlusion_depth": 0.0}, "occlusion_depth"),
+    ):
+        r = http.post("/detect", json={"points": scene.tolist(), "camera_position": camera, **bad})
+        assert r.status_code == 422 and name in r.text, r.text
 
 
 def test_a_flat_object_gets_grasps_backed_off_from_the_table_with_a_warning(http):

@@ -205,3 +205,7 @@ def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_ke
         "clearance": CLEARANCE,
     }
     assert protocol_params(argparse.Namespace(clear_environment=True, clearance=0.01))["clearance"] == 0.01
+    # --camera-position is recorded only when on, so folders made before it existed still resume.
+    on = argparse.Namespace(clear_environment=True, clearance=None, camera_position=True)
+    assert protocol_params(on)["camera_position"] is True
+    assert "camera_position" not in protocol_params(argparse.Namespace(**{**vars(on), "camera_position": False}))

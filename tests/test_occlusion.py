@@ -1,0 +1,59 @@
+"""model.occlusion: the range map of one viewpoint, and grasps whose fingers sweep the space just behind what it saw."""
+
+import numpy as np
+import pytest
+
+from model.geometry import Grasps
+from model.gripper import DEFAULT_GRIPPER, PRE_GRASP_BACKOFF
+from model.occlusion import OCCLUSION_DEPTH, OcclusionMap, finger_sweep
+
+CAMERA = np.array([0.5, 0.0, 0.0])
+
+
+def face() -> np.ndarray:
+    """A 10 × 10 cm square at x = 0, 1 mm apart, seen face-on from CAMERA."""
+    y, z = np.meshgrid(np.linspace(-0.05, 0.05, 101), np.linspace(-0.05, 0.05, 101))
+    return np.column_stack([np.zeros(y.size), y.ravel(), z.ravel()])
+
+
+def top_down(x: float) -> Grasps:
+    """A grasp from above at (x, 0, 0) closing along x: one finger towards the camera, one behind the face."""
+    approach, closing = np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0])
+    rotation = np.column_stack([approach, closing, np.cross(approach, closing)])
+    return Grasps(np.array([[x, 0.0, 0.0]]), rotation[None], np.array([0.05]), np.array([1.0]))
+
+
+def test_depth_behind_is_the_range_past_the_first_surface_on_the_line_of_sight():
+    occ = OcclusionMap(face(), CAMERA)
+    got = occ.depth_behind(np.array([[-0.02, 0.0, 0.0], [0.1, 0.01, 0.0], [0.0, 0.3, 0.0]]))
+    assert got[0] == pytest.approx(0.02, abs=1e-3)  # 2 cm behind the face, straight along the ray
+    assert got[1] == pytest.approx(-0.1, abs=2e-3)  # in front of it: seen to be free
+    assert np.isnan(got[2])  # a direction in which no point was seen: nothing is claimed
+    assert np.isnan(occ.depth_behind(np.array([[1.0, 0.0, 0.0]]))[0])  # behind the camera
+
+
+def test_a_finger_passing_just_behind_a_seen_surface_marks_the_grasp_and_one_farther_behind_does_not():
+    occ = OcclusionMap(face(), CAMERA)
+    inner = DEFAULT_GRIPPER.max_opening / 2
+    # Far finger's inner face 1 cm behind the face: inside the 0.5-3 cm band.
+    assert occ.swept_unseen(top_down(inner - 0.01)).all()
+    # Centred on the face: the far finger is 4.9 cm behind it, past the band; the near one in seen free space.
+    assert not occ.swept_unseen(top_down(0.0)).any()
+    # ... unless the caller asks for a deeper band.
+    assert occ.swept_unseen(top_down(0.0), depth=0.08).all()
+    # Wholly in front of the face: nothing behind anything.
+    assert not occ.swept_unseen(top_down(inner + 0.03)).any()
+    assert OCCLUSION_DEPTH == 0.03
+
+
+def test_the_sweep_covers_both_fingers_from_the_tip_back_over_the_approach():
+    samples = finger_sweep(DEFAULT_GRIPPER)
+    d = DEFAULT_GRIPPER.finger_depth
+    assert samples[:, 0].max() == pytest.approx(d / 2)
+    assert samples[:, 0].min() == pytest.approx(-d / 2 - PRE_GRASP_BACKOFF, abs=0.01)
+    inner = DEFAULT_GRIPPER.max_opening / 2
+    assert set(np.round(np.abs(samples[:, 1]), 6)) == {
+        round(inner, 6),
+        round(inner + DEFAULT_GRIPPER.finger_thickness, 6),
+    }
+    assert (samples[:, 1] > 0).sum() == (samples[:, 1] < 0).sum()

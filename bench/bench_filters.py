@@ -5,8 +5,9 @@
 Detector.detect with the shipped checkpoint (1 torch thread), timed interleaved in one run:
 - bin: a 6x4x10 cm box on a 30 cm table (tests' box_scene, 2048 points) with a bin wall 1 cm from
   it (600 points); top_k 50, collision check with a 2 mm margin and a crop above the table, as the
-  evaluator's clutter attempts ask, without and with a keep-out box around the wall, and with the camera's
-  position (the occlusion test; only the faces a camera up and to the side sees are posted then);
+  evaluator's clutter attempts ask, without and with a keep-out box around the wall;
+- seen faces: the box scene as a camera up and to the side sees it (4096 points, its far faces left out),
+  without and with that camera's position (the occlusion test);
 - flat: a 5 mm plate on the table, whose candidates all dip into the table, so the detector backs
   them off (Detector._backed_off), against the same request on the 10 cm box, which finds free
   grasps at once.
@@ -26,7 +27,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 
 import numpy as np  # noqa: E402
-from conftest import box_scene  # noqa: E402
+from conftest import SEEN_FROM, box_scene, seen_faces  # noqa: E402
 
 from model.detector import Detector  # noqa: E402
 
@@ -48,15 +49,6 @@ def wall_scene(seed: int = 0) -> np.ndarray:
     return np.concatenate([box_scene(2048, seed=seed), wall.astype(np.float32)])
 
 
-CAMERA = (0.35, 0.1, 0.3)
-
-
-def seen_faces() -> np.ndarray:
-    """The box scene as a camera at CAMERA sees it: the box's +x, +y and top faces, and the table."""
-    cloud = box_scene(4096, seed=0)
-    return cloud[(cloud[:, 0] > 0.0299) | (cloud[:, 1] > 0.0199) | (cloud[:, 2] > 0.0999) | (cloud[:, 2] == 0)]
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--reps", type=int, default=20)
@@ -70,8 +62,11 @@ def main() -> int:
             wall_scene(),
             checked | {"workspace": BOX, "keep_out": wall_box},
         ),
-        "seen faces": (seen_faces(), checked | {"workspace": BOX}),
-        "seen faces, + camera_position": (seen_faces(), checked | {"workspace": BOX, "camera_position": CAMERA}),
+        "seen faces": (seen_faces(box_scene(4096)), checked | {"workspace": BOX}),
+        "seen faces, + camera_position": (
+            seen_faces(box_scene(4096)),
+            checked | {"workspace": BOX, "camera_position": SEEN_FROM},
+        ),
         "box on the table (free at once)": (box_scene(2048, seed=1), checked | {"workspace": BOX}),
         "flat plate (backed off)": (plate_scene(), checked | {"workspace": BOX}),
     }

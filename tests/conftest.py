@@ -151,6 +151,14 @@ def box_scene(n: int = 2048, seed: int = 0) -> np.ndarray:
     return (np.round(cloud * 2**16) / 2**16).astype(np.float32)
 
 
+SEEN_FROM = (0.35, 0.1, 0.3)  # a camera up and to the side of box_scene's box
+
+
+def seen_faces(cloud):
+    """box_scene's points a camera at SEEN_FROM sees: the box's +x, +y and top faces, and the table."""
+    return cloud[(cloud[:, 0] > 0.0299) | (cloud[:, 1] > 0.0199) | (cloud[:, 2] > 0.0999) | (cloud[:, 2] == 0)]
+
+
 PLATE_THICKNESS = 0.0045  # m
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from model.geometry import Grasps
 from model.gripper import DEFAULT_GRIPPER, PRE_GRASP_BACKOFF
-from model.occlusion import OCCLUSION_DEPTH, OcclusionMap, finger_sweep
+from model.occlusion import OcclusionMap, finger_sweep
 
 CAMERA = np.array([0.5, 0.0, 0.0])
 
@@ -36,14 +36,13 @@ def test_a_finger_passing_just_behind_a_seen_surface_marks_the_grasp_and_one_far
     occ = OcclusionMap(face(), CAMERA)
     inner = DEFAULT_GRIPPER.max_opening / 2
     # Far finger's inner face 1 cm behind the face: inside the 0.5-3 cm band.
-    assert occ.swept_unseen(top_down(inner - 0.01)).all()
-    # Centred on the face: the far finger is 4.9 cm behind it, past the band; the near one in seen free space.
-    assert not occ.swept_unseen(top_down(0.0)).any()
+    assert occ.swept_unseen(top_down(inner - 0.01), depth=0.03).all()
+    # Centred on the face: the far finger is 4.9 cm behind it, past a 3 cm band; the near one in seen free space.
+    assert not occ.swept_unseen(top_down(0.0), depth=0.03).any()
     # ... unless the caller asks for a deeper band.
     assert occ.swept_unseen(top_down(0.0), depth=0.08).all()
     # Wholly in front of the face: nothing behind anything.
-    assert not occ.swept_unseen(top_down(inner + 0.03)).any()
-    assert OCCLUSION_DEPTH == 0.03
+    assert not occ.swept_unseen(top_down(inner + 0.03), depth=0.08).any()
 
 
 def test_the_sweep_covers_both_fingers_from_the_tip_back_over_the_approach():

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, box_scene, plate_scene
+from conftest import REPO, SEEN_FROM, box_scene, plate_scene, seen_faces
 
 from model.geometry import Grasps, quaternion_to_matrix
 from model.gripper import DEFAULT_GRIPPER, closing_region_mask, gripper_collides
@@ -175,8 +175,8 @@ def test_a_keep_out_box_drops_exactly_the_grasps_that_would_close_on_a_bin_wall(
 
 def test_camera_position_drops_exactly_the_grasps_whose_fingers_sweep_just_behind_what_it_saw(http):
     # The box scene as a camera up and to the side sees it: its far faces are not posted.
-    camera = [0.35, 0.1, 0.3]
-    scene = CLOUD[(CLOUD[:, 0] > 0.0299) | (CLOUD[:, 1] > 0.0199) | (CLOUD[:, 2] > 0.0999) | (CLOUD[:, 2] == 0)]
+    camera = list(SEEN_FROM)
+    scene = seen_faces(CLOUD)
     top_k = 10
     candidates = as_grasps(detect(http, scene, top_k=100))
     unseen = OcclusionMap(scene, camera).swept_unseen(candidates)

@@ -151,7 +151,15 @@ def test_json_over_the_point_limit_is_refused_before_it_is_built(server, http):
 
 def test_a_big_valid_json_cloud_costs_a_small_multiple_of_its_size(server, http):
     cloud = np.resize(GOOD, (200_000, 3)) + np.float32(1e-3)
-    body = json.dumps({"points": cloud.tolist(), "top_k": 1}).encode()  # ~12 MB, at the point limit
+    # ~12 MB, at the point limit, with every option that is an array: they are not counted as points
+    options = {
+        "workspace_min": [-1, -1, -1],
+        "workspace_max": [1, 1, 1],
+        "up": [0, 0, 1],
+        "keep_out": [5, 5, 5, 6, 6, 6],
+        "camera_position": [0.5, 0, 0.5],
+    }
+    body = json.dumps({"points": cloud.tolist(), "top_k": 1, **options}).encode()
     r, grown = peak_rss_while(
         server.process.pid, lambda: http.post("/detect", content=body, headers={"content-type": "application/json"})
     )

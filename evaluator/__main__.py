@@ -140,6 +140,13 @@ def _protocol(p):
         "sweep through space just behind a surface the camera saw (its camera_position: where a hidden "
         "neighbour may be); recorded in run.json, not part of protocol 3's headline figures",
     )
+    p.add_argument(
+        "--antipodal-check",
+        action="store_true",
+        help="ask the service to drop grasps where the points show a finger landing on a surface that leans "
+        "beyond the fingers' friction cone (its antipodal_check); recorded in run.json, not part of protocol "
+        "3's headline figures",
+    )
 
 
 def _ap(p):

@@ -71,6 +71,7 @@ def worker_context(config: dict) -> dict:
         "clear_environment": bool(config.get("clear_environment", False)),
         "clearance": float(config.get("clearance", CLEARANCE)),
         "camera_position": bool(config.get("camera_position", False)),
+        "antipodal_check": bool(config.get("antipodal_check", False)),
         "min_points": int(info.get("min_points", 1)),
         "images": Path(config["out"]) / "images",
     }
@@ -172,12 +173,14 @@ class Attempt:
 
 def protocol_params(args) -> dict:
     """The run parameters of how an attempt asks for and filters grasps, so a folder never mixes two ways:
-    PROTOCOL (folders without it were run before protocol 2), --clear-environment, --clearance and
-    --camera-position."""
+    PROTOCOL (folders without it were run before protocol 2), --clear-environment, --clearance,
+    --camera-position and --antipodal-check."""
     clearance = CLEARANCE if getattr(args, "clearance", None) is None else float(args.clearance)
     params = {"protocol": PROTOCOL, "clear_environment": bool(args.clear_environment), "clearance": clearance}
     if getattr(args, "camera_position", False):  # only when on, so folders made without it still resume
         params["camera_position"] = True
+    if getattr(args, "antipodal_check", False):
+        params["antipodal_check"] = True
     return params
 
 
@@ -234,9 +237,10 @@ def attempt(ctx: dict, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int,
         return nothing_executed("too_few_points")
     cloud = np.concatenate([objects, table])
     camera_position = {"camera_position": camera_pose[:3, 3].tolist()} if ctx["camera_position"] else {}
+    antipodal = {"antipodal_check": True} if ctx["antipodal_check"] else {}
 
     def ask(clearance: float):
-        options = detect_options(sc, ctx["clear_environment"], clearance) | camera_position
+        options = detect_options(sc, ctx["clear_environment"], clearance) | camera_position | antipodal
         det = client.detect(cloud, top_k=top_k, **options)
         out.timings["detect_s"].append(det.latency_s)
         return det

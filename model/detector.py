@@ -34,6 +34,7 @@ import torch
 
 from .c2f import decode_volume
 from .checkpoint import WEIGHTS, load_checkpoint
+from .contact_normals import PadCheck
 from .data import resample_indices
 from .geometry import SAME_GRASP_ANGLE_DEG, SAME_GRASP_DISTANCE, Grasps
 from .gripper import CloudIndex, GripperSpec, body_reach, held_counts, required_opening
@@ -266,6 +267,7 @@ class Detector:
         nms_angle_deg: float = SAME_GRASP_ANGLE_DEG,
         camera_position=None,
         occlusion_depth: float = OCCLUSION_DEPTH,
+        antipodal_check: bool = False,
     ) -> None:
         """Raise DetectorInputError for the first bad argument, exactly as detect_batch would, without
         running the network (a server checks a request before it queues for a worker)."""
@@ -336,6 +338,7 @@ class Detector:
         nms_angle_deg: float = SAME_GRASP_ANGLE_DEG,
         camera_position=None,
         occlusion_depth: float = OCCLUSION_DEPTH,
+        antipodal_check: bool = False,
     ) -> list[Detection]:
         """Grasps for each cloud, best first, in its own frame; one call for all clouds (as fast per cloud
         as single calls: the network takes NETWORK_CHUNK of them per pass).
@@ -352,6 +355,9 @@ class Detector:
             fingers, on their straight way in from the pre-grasp pose, pass through space from
             SURFACE_THICKNESS to occlusion_depth (m) behind the first surface seen along a line of sight
             (model.occlusion): the camera could not see what is there. Its cost is per grasp, not per point.
+        antipodal_check: drop grasps where the posted points show a finger landing on a surface that
+            leans beyond the fingers' friction cone off the closing axis (model.contact_normals): the
+            squeeze would push the object out. Sides the view did not see are not judged.
         max_collision_tests: a bound on the point-in-gripper tests per cloud (points × grasps
             checked, by either test); a cloud whose top_k grasps alone would exceed it is refused,
             and the search for free grasps stops when it is spent.
@@ -373,6 +379,7 @@ class Detector:
             nms_angle_deg=nms_angle_deg,
             camera_position=camera_position,
             occlusion_depth=occlusion_depth,
+            antipodal_check=antipodal_check,
         )
         top_k = int(top_k)
         rot = rotation_to_z(up)
@@ -418,12 +425,12 @@ class Detector:
                 unseen = None  # the whole posted cloud occludes, the points outside the workspace too
                 if camera_position is not None:
                     unseen = (OcclusionMap(checked[i], camera_position), occlusion_depth)
-                grasps[i], seconds = self._select(*selection, margin=collision_margin, unseen=unseen)
+                pads = PadCheck(checked[i]) if antipodal_check else None  # the whole posted cloud, as for unseen
+                tests = {"margin": collision_margin, "unseen": unseen, "pads": pads}
+                grasps[i], seconds = self._select(*selection, **tests)
                 collision_s += seconds
                 if collision_check and len(grasps[i]) == 0:
-                    grasps[i], seconds, backed_off[i] = self._backed_off(
-                        *selection, margin=collision_margin, unseen=unseen
-                    )
+                    grasps[i], seconds, backed_off[i] = self._backed_off(*selection, **tests)
                     collision_s += seconds
         # Every detection of a batch reports the batch's times.
         timings = {
@@ -444,9 +451,7 @@ class Detector:
             for i in range(len(clouds))
         ]
 
-    def _backed_off(
-        self, cand: Grasps, net_points: np.ndarray, to_input, cloud, fixtures, top_k, *options, margin=0.0, unseen=None
-    ):
+    def _backed_off(self, cand: Grasps, net_points: np.ndarray, to_input, cloud, fixtures, top_k, *options, **tests):
         """When no candidate's open hand is clear of the cloud: (grasps, seconds, the distance they were moved).
         The MAX_SEARCH best candidates, moved back along their approach by each of BACKOFF_STEPS in turn, through
         the same selection (the steps share one more collision budget) with those that no longer hold
@@ -469,9 +474,8 @@ class Detector:
                 max_opening,
                 share,
                 *nms,
-                margin=margin,
                 min_held=MIN_HELD_POINTS,
-                unseen=unseen,
+                **tests,  # margin, unseen, pads: as _select takes them
             )
             seconds += t
             if len(kept):
@@ -493,6 +497,7 @@ class Detector:
         margin: float = 0.0,
         min_held: int = 0,
         unseen: tuple[OcclusionMap, float] | None = None,
+        pads: PadCheck | None = None,
     ) -> tuple[Grasps, float]:
         """The first top_k candidates, best first, that pass the filters and survive NMS, in the
         input frame with their widths; and the seconds spent on collision tests.
@@ -501,11 +506,12 @@ class Detector:
         drop candidates before NMS (a grasp too wide for the hand, or holding nothing, suppresses
         nothing); NMS; then the tests on the survivors: collision (`cloud` is the whole posted
         cloud, or None for no test), closing region (`fixtures`: the points in the
-        keep-out boxes, or None for no test) and unseen space (`unseen`: the occlusion map and depth,
-        or None for no test). Greedy NMS fed in score order keeps exactly what full NMS
-        keeps, so the candidates go through the filters a block at a time, and the search stops
-        as soon as top_k pass: no over-fetch factor, no fewer than top_k when that many pass among
-        the MAX_SEARCH best, and no work on the candidates after the last one needed.
+        keep-out boxes, or None for no test), unseen space (`unseen`: the occlusion map and depth,
+        or None for no test) and the antipodal test (`pads`, or None). Greedy NMS fed in score order
+        keeps exactly what full NMS keeps, so the candidates go through the filters a block at a
+        time, and the search stops as soon as top_k pass: no over-fetch factor, no fewer than top_k
+        when that many pass among the MAX_SEARCH best, and no work on the candidates after the last
+        one needed.
         """
         # Whole arrays first: a reduction per row costs ~1.5 ms for 38,400 candidates, and is only
         # needed to find the bad ones.
@@ -516,7 +522,8 @@ class Detector:
             log.warning("dropped %d non-finite grasp candidates from the network", int((~finite).sum()))
             cand = cand[np.flatnonzero(finite)]
         tests = [c for c in (cloud, fixtures) if c is not None]
-        if max_opening is None and not tests and unseen is None and not min_held:
+        per_grasp = [t for t in (unseen, pads) if t is not None]  # tests whose cost is per grasp, not per point
+        if max_opening is None and not tests and not per_grasp and not min_held:
             kept = cand[nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)]
             kept.width = required_opening(net_points, kept, self.gripper, WIDTH_MARGIN)
             return kept.transformed(*to_input), 0.0
@@ -538,7 +545,7 @@ class Detector:
                 block = block[width[block] <= max_opening]
             if min_held:  # the network's points between the open fingers, a block at a time as the search needs
                 block = block[held_counts(net_points, ranked[block], self.gripper) >= min_held]
-            if not tests and unseen is None:  # every survivor is kept: the search ends with the top_k-th
+            if not tests and not per_grasp:  # every survivor is kept: the search ends with the top_k-th
                 survivors = block[nms.keep(ranked.position[block], ranked.rotation[block], top_k - len(kept))]
                 kept.extend(survivors.tolist())
                 continue
@@ -563,6 +570,8 @@ class Detector:
                 hits |= between.held(in_input[todo], self.gripper, opening=opening)
             if unseen is not None:
                 hits |= unseen[0].swept_unseen(in_input[todo], unseen[1], self.gripper, opening)
+            if pads is not None:
+                hits |= pads.misaligned(in_input[todo], self.gripper, opening)
             collision_s += time.perf_counter() - t0
             tests_left -= len(todo)
             tested += len(todo)

@@ -445,6 +445,7 @@ def detector_kwargs(opts: DetectOptions, max_collision_tests: int) -> dict:
         "max_collision_tests": max_collision_tests,
         "camera_position": opts.camera_position,
         "occlusion_depth": opts.occlusion_depth,
+        "antipodal_check": opts.antipodal_check,
     }
 
 

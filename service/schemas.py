@@ -109,6 +109,13 @@ class DetectOptions(BaseModel):
         allow_inf_nan=False,
         description="With camera_position: how far (metres) behind a seen surface the fingers may not pass.",
     )
+    antipodal_check: bool = Field(
+        False,
+        description="Drop grasps where the posted points show a finger landing on a surface that leans more than "
+        "the fingers' friction cone (mu 0.5: 26.6°) off the closing axis, such as off-centre on a round body or "
+        "on a cone's slope: the squeeze would push the object out of the hand. A finger's side is judged where "
+        "the seen surface goes on beyond its contact; sides the view did not see are not. Default: no such test.",
+    )
     max_opening: float | None = Field(
         None,
         gt=0,

@@ -159,6 +159,17 @@ def seen_faces(cloud):
     return cloud[(cloud[:, 0] > 0.0299) | (cloud[:, 1] > 0.0199) | (cloud[:, 2] > 0.0999) | (cloud[:, 2] == 0)]
 
 
+def lying_cylinder_scene(n: int = 3000, seed: int = 0, radius: float = 0.03) -> np.ndarray:
+    """A 12 cm cylinder lying along x on a 30 × 30 cm table, its upper half seen from above (float32)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    t, x = rng.uniform(0, np.pi, n), rng.uniform(-0.06, 0.06, n)
+    cylinder = np.column_stack([x, radius * np.cos(t), radius + radius * np.sin(t)])
+    table = np.column_stack([rng.uniform(-0.15, 0.15, (n // 2, 2)), np.zeros(n // 2)])
+    return np.concatenate([cylinder, table]).astype(np.float32)
+
+
 PLATE_THICKNESS = 0.0045  # m
 
 

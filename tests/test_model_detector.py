@@ -3,8 +3,10 @@
 import numpy as np
 import pytest
 import torch
+from conftest import lying_cylinder_scene
 
 from model.checkpoint import WEIGHTS, load_checkpoint, save_checkpoint
+from model.contact_normals import PadCheck
 from model.detector import (
     CheckpointError,
     Detection,
@@ -190,6 +192,15 @@ def test_camera_position_drops_exactly_the_grasps_whose_fingers_sweep_just_behin
     with pytest.raises(DetectorInputError, match="occlusion_depth must lie in") as bad:
         detector.detect(scene, camera_position=camera, occlusion_depth=0.0)
     assert bad.value.field == "occlusion_depth"
+
+
+def test_antipodal_check_drops_exactly_the_grasps_whose_fingers_land_on_a_seen_slope(detector):
+    scene = lying_cylinder_scene()
+    ranked = detector.detect(scene, top_k=400).grasps
+    misaligned = PadCheck(scene).misaligned(ranked)
+    top_k = int(np.flatnonzero(misaligned)[0]) + 5  # far enough down the ranking that some are dropped
+    checked = detector.detect(scene, top_k=top_k, antipodal_check=True)
+    np.testing.assert_allclose(checked.grasps.position, ranked[np.flatnonzero(~misaligned)[:top_k]].position, atol=1e-9)
 
 
 @pytest.mark.parametrize(

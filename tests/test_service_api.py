@@ -11,8 +11,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, SEEN_FROM, box_scene, plate_scene, seen_faces
+from conftest import REPO, SEEN_FROM, box_scene, lying_cylinder_scene, plate_scene, seen_faces
 
+from model.contact_normals import PadCheck
 from model.geometry import Grasps, quaternion_to_matrix
 from model.gripper import DEFAULT_GRIPPER, closing_region_mask, gripper_collides
 from model.occlusion import OcclusionMap
@@ -22,6 +23,18 @@ CLOUD = box_scene(2048, seed=0)
 
 def detect(http, cloud=CLOUD, **options):
     r = http.post("/detect", json={"points": cloud.tolist(), **options})
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def detect_binary(http, cloud, params) -> dict:
+    """The same request as `detect`, in the binary form: float32 bytes, the options as query parameters."""
+    r = http.post(
+        "/detect",
+        content=cloud.astype("<f4").tobytes(),
+        headers={"Content-Type": "application/octet-stream"},
+        params=params,
+    )
     assert r.status_code == 200, r.text
     return r.json()
 
@@ -186,14 +199,8 @@ def test_camera_position_drops_exactly_the_grasps_whose_fingers_sweep_just_behin
         as_grasps(checked).position, candidates[np.flatnonzero(~unseen)[:top_k]].position, atol=1e-9
     )
     # The binary form takes it as a repeated query parameter, with the same answer.
-    r = http.post(
-        "/detect",
-        content=scene.astype("<f4").tobytes(),
-        headers={"Content-Type": "application/octet-stream"},
-        params=[("top_k", top_k), *(("camera_position", v) for v in camera)],
-    )
-    assert r.status_code == 200, r.text
-    assert r.json()["grasps"] == checked["grasps"]
+    binary = detect_binary(http, scene, [("top_k", top_k), *(("camera_position", v) for v in camera)])
+    assert binary["grasps"] == checked["grasps"]
     # Refused by name: a camera of 2 numbers, and a band no deeper than the surface itself.
     for bad, name in (
         ({"camera_position": camera[:2]}, "camera_position"),
@@ -201,6 +208,22 @@ def test_camera_position_drops_exactly_the_grasps_whose_fingers_sweep_just_behin
     ):
         r = http.post("/detect", json={"points": scene.tolist(), "camera_position": camera, **bad})
         assert r.status_code == 422 and name in r.text, r.text
+
+
+def test_antipodal_check_drops_exactly_the_grasps_whose_fingers_land_on_a_seen_slope(http):
+    scene = lying_cylinder_scene()
+    candidates = as_grasps(detect(http, scene, top_k=100))
+    misaligned = PadCheck(scene).misaligned(candidates)
+    top_k = int(np.flatnonzero(misaligned)[0]) + 5  # far enough down the ranking that some are dropped
+    checked = detect(http, scene, top_k=top_k, antipodal_check=True)
+    np.testing.assert_allclose(
+        as_grasps(checked).position, candidates[np.flatnonzero(~misaligned)[:top_k]].position, atol=1e-9
+    )
+    # The binary form takes it as a query parameter, with the same answer.
+    assert detect_binary(http, scene, {"top_k": top_k, "antipodal_check": "true"})["grasps"] == checked["grasps"]
+    # Not a yes or no: refused by name.
+    r = http.post("/detect", json={"points": scene.tolist(), "antipodal_check": "perhaps"})
+    assert r.status_code == 422 and "antipodal_check" in r.text, r.text
 
 
 def test_a_flat_object_gets_grasps_backed_off_from_the_table_with_a_warning(http):

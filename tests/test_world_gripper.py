@@ -209,3 +209,7 @@ def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_ke
     on = argparse.Namespace(clear_environment=True, clearance=None, camera_position=True)
     assert protocol_params(on)["camera_position"] is True
     assert "camera_position" not in protocol_params(argparse.Namespace(**{**vars(on), "camera_position": False}))
+    # So is --antipodal-check.
+    on = argparse.Namespace(clear_environment=True, clearance=None, antipodal_check=True)
+    assert protocol_params(on)["antipodal_check"] is True
+    assert "antipodal_check" not in protocol_params(argparse.Namespace(**{**vars(on), "antipodal_check": False}))

@@ -1,0 +1,57 @@
+"""model.contact_normals: where each finger lands on the posted points, and whether the surface there lies
+within the fingers' friction cone of the closing axis."""
+
+import numpy as np
+from conftest import box_scene, lying_cylinder_scene, seen_faces
+
+from model.contact_normals import PadCheck, pad_alignment
+from model.geometry import Grasps
+
+RADIUS = 0.03  # lying_cylinder_scene's
+
+
+def grasp(position, approach, closing) -> Grasps:
+    approach, closing = np.asarray(approach, float), np.asarray(closing, float)
+    approach, closing = approach / np.linalg.norm(approach), closing / np.linalg.norm(closing)
+    rotation = np.column_stack([approach, closing, np.cross(approach, closing)])
+    return Grasps(np.asarray(position, float)[None], rotation[None], np.array([0.08]), np.array([1.0]))
+
+
+def test_fingers_square_on_a_cylinder_pass_and_fingers_on_its_seen_slopes_do_not():
+    scene = lying_cylinder_scene()
+    across = dict(approach=[0, 0, -1], closing=[0, 1, 0])  # from above, across the axis
+    centred = grasp([0, 0, RADIUS], **across)
+    assert not PadCheck(scene).misaligned(centred)[0]
+    # 35 mm higher the fingertips reach only the upper flanks, 30 degrees off square (sin 30 = 15 mm / 30 mm),
+    # beyond the friction cone (26.6 degrees): the squeeze would push the cylinder down out of the hand.
+    raised = grasp([0, 0, RADIUS + 0.035], **across)
+    np.testing.assert_allclose(pad_alignment(scene, raised)[0], np.cos(np.radians(30)), atol=0.05)
+    assert PadCheck(scene).misaligned(raised)[0]
+    # The same grasp passes a check whose cone is wider than 30 degrees.
+    assert not PadCheck(scene, min_cos=np.cos(np.radians(35))).misaligned(raised)[0]
+
+
+def test_a_face_the_view_did_not_see_is_not_judged():
+    # The box as a camera up and to the side sees it: its -x face is not posted. A grasp from the +y side,
+    # tilted down and turned a little, closing along -x: on that side the pad's edge crosses the top face
+    # (parallel to the closing axis), and the finger would slide along it to the unseen face.
+    seen = seen_faces(box_scene())
+    approach = np.array([-0.18, 0.97, -0.18])
+    closing = np.array([-0.98, -0.18, 0.0])
+    closing -= closing @ approach / (approach @ approach) * approach
+    g = grasp([0.014, -0.018, 0.091], approach=approach, closing=closing)
+    alignment = pad_alignment(seen, g)[0]
+    assert np.isnan(alignment[0]), "the unseen side is not judged"
+    assert not PadCheck(seen).misaligned(g)[0]
+    # What keeps it unjudged is the sliding rule: without it, the top face would count as the contact.
+    assert pad_alignment(seen, g, sliding=0.0)[0][0] < 0.2
+    # And on the box with every face posted, the same finger lands square on the -x face.
+    assert not PadCheck(box_scene()).misaligned(g)[0]
+
+
+def test_nothing_posted_near_a_grasp_judges_nothing():
+    g = grasp([0, 0, RADIUS], approach=[0, 0, -1], closing=[0, 1, 0])
+    assert np.isnan(pad_alignment(np.zeros((0, 3)), g)).all()
+    assert not PadCheck(np.zeros((0, 3))).misaligned(g)[0]
+    far = lying_cylinder_scene() + [1.0, 0, 0]
+    assert np.isnan(pad_alignment(far, g)).all()

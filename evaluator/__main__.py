@@ -138,14 +138,15 @@ def _protocol(p):
         action="store_true",
         help="post the camera's position with each cloud, so that the service also drops grasps whose fingers "
         "sweep through space just behind a surface the camera saw (its camera_position: where a hidden "
-        "neighbour may be); recorded in run.json, not part of protocol 3's headline figures",
+        "neighbour may be); recorded in run.json, not part of the headline protocol",
     )
     p.add_argument(
         "--antipodal-check",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=True,
         help="ask the service to drop grasps where the points show a finger landing on a surface that leans "
-        "beyond the fingers' friction cone (its antipodal_check); recorded in run.json, not part of protocol "
-        "3's headline figures",
+        "beyond the fingers' friction cone (its antipodal_check; protocol 4); --no-antipodal-check asks as "
+        "protocol 3 did",
     )
 
 

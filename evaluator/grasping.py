@@ -47,8 +47,9 @@ COLLISION_MARGIN = LabelParams().collision_margin  # the margin the ground-truth
 CLEARANCE = 0.006
 # How an attempt asks for grasps (protocol_params). 2: the service's collision check keeps COLLISION_MARGIN, and
 # --clear-environment gives it keep-out boxes (detect_options); 3: the check keeps --clearance instead, and an attempt
-# asks again with COLLISION_MARGIN when nothing keeps it (attempt)
-PROTOCOL = 3
+# asks again with COLLISION_MARGIN when nothing keeps it (attempt); 4: the service's antipodal test drops grasps
+# whose fingers would land on a seen slope beyond the friction cone (--antipodal-check, on by default)
+PROTOCOL = 4
 # m: --clear-environment's keep-out boxes are a tray's walls grown by this, so every point seen on a wall
 # (depth quantisation puts some 0.7 mm off its face) lies in one
 FIXTURE_MARGIN = 0.0015
@@ -174,13 +175,19 @@ class Attempt:
 def protocol_params(args) -> dict:
     """The run parameters of how an attempt asks for and filters grasps, so a folder never mixes two ways:
     PROTOCOL (folders without it were run before protocol 2), --clear-environment, --clearance,
-    --camera-position and --antipodal-check."""
+    --antipodal-check and --camera-position. --no-antipodal-check asks as protocol 3 did, and is
+    recorded as protocol 3, so protocol 3's folders still resume."""
     clearance = CLEARANCE if getattr(args, "clearance", None) is None else float(args.clearance)
-    params = {"protocol": PROTOCOL, "clear_environment": bool(args.clear_environment), "clearance": clearance}
+    antipodal = bool(getattr(args, "antipodal_check", True))
+    params = {
+        "protocol": PROTOCOL if antipodal else 3,
+        "clear_environment": bool(args.clear_environment),
+        "clearance": clearance,
+    }
+    if antipodal:
+        params["antipodal_check"] = True
     if getattr(args, "camera_position", False):  # only when on, so folders made without it still resume
         params["camera_position"] = True
-    if getattr(args, "antipodal_check", False):
-        params["antipodal_check"] = True
     return params
 
 

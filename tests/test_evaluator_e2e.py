@@ -176,17 +176,21 @@ def test_same_seed_same_trials_whatever_the_workers(live_server, object_dirs, tm
     assert len({r["seed"] for r in runs[0]}) == 2
 
 
-@pytest.mark.parametrize("flag", ["--camera-position", "--antipodal-check"])
-def test_a_filter_flag_reaches_the_service_and_is_part_of_the_run(live_server, object_dirs, tmp_path, flag):
+@pytest.mark.parametrize(
+    ("flag", "name", "recorded"),
+    [("--camera-position", "camera_position", True), ("--no-antipodal-check", "protocol", 3)],
+)
+def test_a_filter_flag_reaches_the_service_and_is_part_of_the_run(
+    live_server, object_dirs, tmp_path, flag, name, recorded
+):
     clean, _ = object_dirs
     out = tmp_path / "filtered"
-    name = flag[2:].replace("-", "_")
     common = ["--url", live_server.url, "--out", str(out), "--seed", "5", "--workers", "1", "--objects", str(clean)]
     res = evaluate("single", *common, "--trials", "2", flag)
     assert res.returncode == 0, res.stderr
     # The service took the option with every cloud (a refused request would be a trial error).
     assert all(r["outcome"] in ("success", "failure") and r["timings"]["detect_s"] for r in records(out, "single"))
-    assert json.loads((out / "run.json").read_text())["single"][name] is True
+    assert json.loads((out / "run.json").read_text())["single"][name] == recorded
     # A folder run with it is not resumed without it: that would mix two ways of asking.
     res = evaluate("single", *common, "--trials", "3")
     assert res.returncode != 0 and name in res.stderr

@@ -198,18 +198,21 @@ def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_ke
         assert len(boxes(detect_options(sc, clear_environment=True))) == 1
     finally:
         sc.close()
-    # The run records both, so a folder run another way is not resumed.
-    assert protocol_params(argparse.Namespace(clear_environment=False, clearance=None)) == {
+    # The run records them all, so a folder run another way is not resumed.
+    assert protocol_params(argparse.Namespace(clear_environment=False, clearance=None, antipodal_check=True)) == {
         "protocol": PROTOCOL,
         "clear_environment": False,
         "clearance": CLEARANCE,
+        "antipodal_check": True,
     }
     assert protocol_params(argparse.Namespace(clear_environment=True, clearance=0.01))["clearance"] == 0.01
+    # --no-antipodal-check asks as protocol 3 did, and records exactly what protocol 3's folders hold.
+    assert protocol_params(argparse.Namespace(clear_environment=True, clearance=None, antipodal_check=False)) == {
+        "protocol": 3,
+        "clear_environment": True,
+        "clearance": CLEARANCE,
+    }
     # --camera-position is recorded only when on, so folders made before it existed still resume.
     on = argparse.Namespace(clear_environment=True, clearance=None, camera_position=True)
     assert protocol_params(on)["camera_position"] is True
     assert "camera_position" not in protocol_params(argparse.Namespace(**{**vars(on), "camera_position": False}))
-    # So is --antipodal-check.
-    on = argparse.Namespace(clear_environment=True, clearance=None, antipodal_check=True)
-    assert protocol_params(on)["antipodal_check"] is True
-    assert "antipodal_check" not in protocol_params(argparse.Namespace(**{**vars(on), "antipodal_check": False}))

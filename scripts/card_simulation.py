@@ -60,6 +60,16 @@ def rows(run: Path, weights_sha256: str) -> list[dict]:
     return out
 
 
+def protocols(run: Path) -> list:
+    """The evaluator protocols the run's folders were made under (their run.json), for the note."""
+    found = set()
+    for name in SETS:
+        path = run / name / "run.json"
+        if path.is_file():
+            found |= {task.get("protocol") for task in json.loads(path.read_text()).values()}
+    return sorted(p for p in found if p is not None)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", required=True, help="the OUT folder of scripts/headline.sh")
@@ -73,7 +83,9 @@ def main(argv=None) -> int:
     card["simulation"] = {
         "rows": table,
         "note": (
-            f"One camera view per attempt, seed {table[0]['seed']}; "
+            f"One camera view per attempt, seed {table[0]['seed']}"
+            + "".join(f", evaluator protocol {p}" for p in protocols(Path(args.run)))
+            + "; "
             f"command: `{args.command or 'bash scripts/headline.sh'}`, stored by `{stored_by}`."
         ),
     }

@@ -44,9 +44,9 @@ class SurfaceNormals:
     """Unit normals (sign arbitrary) of a cloud's points, fitted on demand and kept: NaN where fewer than
     MIN_NEIGHBOURS points lie within NORMAL_RADIUS."""
 
-    def __init__(self, points: np.ndarray, tree: cKDTree | None = None, radius: float = NORMAL_RADIUS):
+    def __init__(self, points: np.ndarray, radius: float = NORMAL_RADIUS):
         self.points, self.radius = points, radius
-        self.tree = cKDTree(points) if tree is None else tree
+        self.tree = cKDTree(points)
         self.normals = np.full(points.shape, np.nan)
         self.fitted = np.zeros(len(points), dtype=bool)
 

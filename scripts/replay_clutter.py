@@ -33,10 +33,6 @@ from model.geometry import Grasps  # noqa: E402
 ON_TOP = -0.5  # a contact whose normal (from the other body onto the target) points this far down: it rests on it
 
 
-def closing_frame(rotation) -> np.ndarray:
-    return np.asarray(rotation, dtype=float).reshape(3, 3)
-
-
 def in_hand(hand, target) -> tuple[np.ndarray, np.ndarray]:
     """The target's position and rotation in the hand's frame."""
     hp, hq = p.getBasePositionAndOrientation(hand.body, physicsClientId=hand.client)
@@ -46,31 +42,22 @@ def in_hand(hand, target) -> tuple[np.ndarray, np.ndarray]:
     return np.array(rp), np.array(p.getMatrixFromQuaternion(rq)).reshape(3, 3)
 
 
-def pad_contact(hand, finger: int) -> dict:
-    """Where one finger meets the target, in the grasp frame (x approach, y closing, tips at x = D/2,
-    pad edges at z = +-H/2): the least distance of a contact in from the fingertips and from the pad's
-    side edges (mm), and how well the contact normals line up with the closing axis (force-weighted
-    |cos|; 1: square on the pad, as a good label assumes)."""
-    position, rotation = hand.grasp
-    spec = hand.spec
+def normal_cos(hand, finger: int) -> float | None:
+    """How square one finger meets the target: the force-weighted |cos| between its contact normals and
+    the closing axis (1: square on the pad, as a good label assumes; None: no contact)."""
     contacts = hand.contacts(finger, hand.target)
     if not contacts:
-        return {"tip_margin_mm": None, "edge_margin_mm": None, "normal_cos": None}
-    local = (np.array([c[5] for c in contacts]) - position) @ rotation
+        return None
     force = np.array([c[9] for c in contacts])
-    cos = np.abs(np.array([c[7] for c in contacts]) @ rotation[:, 1])
-    return {
-        "tip_margin_mm": round(1000 * float(np.min(spec.finger_depth / 2 - local[:, 0])), 1),
-        "edge_margin_mm": round(1000 * float(np.min(spec.finger_height / 2 - np.abs(local[:, 2]))), 1),
-        "normal_cos": round(float(force @ cos / force.sum()) if force.sum() > 0 else float(cos.mean()), 3),
-    }
+    cos = np.abs(np.array([c[7] for c in contacts]) @ hand.closing)
+    return round(float(force @ cos / force.sum()) if force.sum() > 0 else float(cos.mean()), 3)
 
 
 def lift_watched(move_to, lifts: list):
     """SimGripper._move_to, also noting, for the lift (the one move made without contact checks), how far
     the target turned (degrees) and slid (mm) in the hand from its start to its end, and, at its start,
-    the squeeze (N, summed normal force) each finger puts on the target and on other bodies, and where
-    each finger meets the target (`pad_contact`)."""
+    the squeeze (N, summed normal force) each finger puts on the target and on other bodies, and how
+    square each finger meets the target (`normal_cos`)."""
 
     def wrapped(hand, start, end, quat, speed, check_contacts):
         if check_contacts or hand.target is None:
@@ -80,7 +67,7 @@ def lift_watched(move_to, lifts: list):
             name: [round(sum(c[9] for c in hand.contacts(finger) if pick(c[2])), 2) for finger in hand.fingers]
             for name, pick in (("on_target", lambda b: b == hand.target), ("on_others", lambda b: b != hand.target))
         }
-        pads = [pad_contact(hand, finger) for finger in hand.fingers]
+        square = [normal_cos(hand, finger) for finger in hand.fingers]
         out = move_to(hand, start, end, quat, speed, check_contacts)
         p1, r1 = in_hand(hand, hand.target)
         turn = np.degrees(np.arccos(np.clip((np.trace(r0.T @ r1) - 1) / 2, -1, 1)))
@@ -89,7 +76,7 @@ def lift_watched(move_to, lifts: list):
                 "lift_turn_deg": float(turn),
                 "lift_slide_mm": float(1000 * np.linalg.norm(p1 - p0)),
                 **{f"squeeze_{name}": v for name, v in squeeze.items()},
-                **{key: [pad[key] for pad in pads] for key in ("tip_margin_mm", "edge_margin_mm", "normal_cos")},
+                "normal_cos": square,
             }
         )
         return out
@@ -103,21 +90,22 @@ def measured(execute, notes: list, lifts: list):
     touches the target after a drop or an empty grasp."""
 
     def wrapped(hand, position, rotation, target):
+        position, rotation = np.asarray(position, dtype=float), np.asarray(rotation, dtype=float).reshape(3, 3)
         # PyBullet reports a base's pose at its centre of mass (its inertial frame)
         com = np.array(p.getBasePositionAndOrientation(target, physicsClientId=hand.client)[0])
         mass = p.getDynamicsInfo(target, -1, physicsClientId=hand.client)[0]
-        lever = com - np.asarray(position, dtype=float)
-        closing = closing_frame(rotation)[:, 1]
+        lever = com - position
+        closing = rotation[:, 1]
         note = {
             "com_distance": float(np.linalg.norm(lever)),
             "mass": mass,
             "closing_torque": float(abs(np.cross(lever, [0, 0, -9.81 * mass]) @ closing)),
         }
         if hand.cloud is not None:  # what the points alone say of the same contacts (model.contact_normals)
-            grasp = Grasps(np.asarray(position, float)[None], closing_frame(rotation)[None], np.zeros(1), np.zeros(1))
+            grasp = Grasps(position[None], rotation[None], np.zeros(1), np.zeros(1))
             cos = pad_alignment(hand.cloud, grasp)[0]
             note["points_cos"] = [None if np.isnan(c) else round(float(c), 3) for c in cos]
-        hand.target, hand.grasp, start = target, (np.asarray(position, float), closing_frame(rotation)), len(lifts)
+        hand.target, hand.closing, start = target, closing, len(lifts)
         out = execute(hand, position, rotation, target)
         hand.target = None
         if len(lifts) > start:
@@ -131,8 +119,8 @@ def measured(execute, notes: list, lifts: list):
             np.savez_compressed(
                 hand.save / f"{len(notes):05d}.npz",
                 cloud=hand.cloud.astype(np.float32),
-                position=np.asarray(position, float),
-                rotation=closing_frame(rotation),
+                position=position,
+                rotation=rotation,
                 notes=json.dumps(notes[-1]),
             )
         return out

@@ -14,7 +14,10 @@ NORMAL_RADIUS of its footprint) lies between OUTWARD_SEEN and NORMAL_RADIUS fart
 closing axis. Then the finger lands on a slope that widens beyond it, and the slope was seen. Where
 nothing seen lies beyond (a face square to the pad, or the rim of what one view saw, with a face
 nobody saw behind it), nothing is known against the grasp. A point's surface normal is the axis of
-least spread of its neighbours within NORMAL_RADIUS. A seen surface nearly parallel to the closing
+least spread of its neighbours within NORMAL_RADIUS. The points are the objects' (the detector gives the
+workspace crop less the keep-out boxes): a table seen densely beside a thin object would tilt its edge
+normals past the cone and, lying beyond the edge, make a side judged that the object's own points leave
+unjudged. A seen surface nearly parallel to the closing
 axis (|cos| below SLIDING_COS) is not where the finger lands: the pad slides along it (a box's top
 face, where the pad's edge crosses it) and meets whatever lies beyond, unseen. A judged finger's
 alignment is the median |cos| between the closing axis and the normals of its other contacts.

@@ -357,7 +357,9 @@ class Detector:
             (model.occlusion): the camera could not see what is there. Its cost is per grasp, not per point.
         antipodal_check: drop grasps where the posted points show a finger landing on a surface that
             leans beyond the fingers' friction cone off the closing axis (model.contact_normals): the
-            squeeze would push the object out. Sides the view did not see are not judged.
+            squeeze would push the object out. Sides the view did not see are not judged. It looks at the
+            objects only: the points in the workspace and in no keep_out box (a table or wall point beside
+            an object's edge would tilt that edge's normals, and is not where a finger lands).
         max_collision_tests: a bound on the point-in-gripper tests per cloud (points × grasps
             checked, by either test); a cloud whose top_k grasps alone would exceed it is refused,
             and the search for free grasps stops when it is spent.
@@ -393,6 +395,9 @@ class Detector:
             for i, pts in enumerate(checked):
                 inside = in_boxes(pts, keep_out)
                 fixtures[i] = pts[inside] if inside.any() else None
+        objects = cropped  # what the fingers may land on: the antipodal test's points
+        if keep_out and antipodal_check:
+            objects = [pts[~in_boxes(pts, keep_out)] for pts in cropped]
         runnable = [i for i, pts in enumerate(cropped) if len(pts) >= self.min_points]
         n_in = self.model.config.num_points
         prepared, centres = {}, {}
@@ -425,7 +430,7 @@ class Detector:
                 unseen = None  # the whole posted cloud occludes, the points outside the workspace too
                 if camera_position is not None:
                     unseen = (OcclusionMap(checked[i], camera_position), occlusion_depth)
-                pads = PadCheck(checked[i]) if antipodal_check else None  # the whole posted cloud, as for unseen
+                pads = PadCheck(objects[i]) if antipodal_check else None
                 tests = {"margin": collision_margin, "unseen": unseen, "pads": pads}
                 grasps[i], seconds = self._select(*selection, **tests)
                 collision_s += seconds

@@ -170,6 +170,22 @@ def lying_cylinder_scene(n: int = 3000, seed: int = 0, radius: float = 0.03) -> 
     return np.concatenate([cylinder, table]).astype(np.float32)
 
 
+def thin_rod_scene(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(scene, the rod's points): a 10 cm rod of 5 mm radius lying along x, its upper half seen, on a table
+    seen densely around it, as a render posts them (a few hundred points of a thin object, thousands of
+    table points around it). float32."""
+    import numpy as np
+
+    rng, r = np.random.default_rng(seed), THIN_ROD_RADIUS
+    t, x = rng.uniform(0, np.pi, 400), rng.uniform(-0.05, 0.05, 400)
+    rod = np.column_stack([x, r * np.cos(t), r + r * np.sin(t)])
+    table = np.column_stack([rng.uniform(-0.07, 0.07, 3000), rng.uniform(-0.03, 0.03, 3000), np.zeros(3000)])
+    table = table[(np.abs(table[:, 1]) > r) | (np.abs(table[:, 0]) > 0.05)]  # none under the rod
+    return np.concatenate([rod, table]).astype(np.float32), rod.astype(np.float32)
+
+
+THIN_ROD_RADIUS = 0.005  # m
+
 PLATE_THICKNESS = 0.0045  # m
 
 

@@ -2,9 +2,9 @@
 within the fingers' friction cone of the closing axis."""
 
 import numpy as np
-from conftest import box_scene, lying_cylinder_scene, seen_faces
+from conftest import THIN_ROD_RADIUS, box_scene, lying_cylinder_scene, seen_faces, thin_rod_scene
 
-from model.contact_normals import PadCheck, pad_alignment
+from model.contact_normals import MIN_PAD_COS, PadCheck, pad_alignment
 from model.geometry import Grasps
 
 RADIUS = 0.03  # lying_cylinder_scene's
@@ -47,6 +47,20 @@ def test_a_face_the_view_did_not_see_is_not_judged():
     assert pad_alignment(seen, g, sliding=0.0)[0][0] < 0.2
     # And on the box with every face posted, the same finger lands square on the -x face.
     assert not PadCheck(box_scene()).misaligned(g)[0]
+
+
+def test_a_table_beside_a_thin_rod_tilts_its_normals_and_only_the_rods_points_judge_it_right():
+    # From the side, along the rod, the fingers across it: the pads (4 to 24 mm above the table) cover its
+    # widest line, 5 mm up, where the surface is square to them; such a grasp holds in the simulator.
+    scene, rod = thin_rod_scene()
+    g = grasp([0, 0, THIN_ROD_RADIUS + 0.009], approach=[1, 0, 0], closing=[0, 1, 0])
+    # On the whole cloud, the table points within a normal's 8 mm tilt the edge's normals past the cone,
+    # and the table beyond the edge makes both sides judged: the test would refuse it.
+    assert (pad_alignment(scene, g)[0] < MIN_PAD_COS).all()
+    assert PadCheck(scene).misaligned(g)[0]
+    # On the rod's own points nothing seen lies beyond its widest line: nothing is known against it.
+    assert np.isnan(pad_alignment(rod, g)).all()
+    assert not PadCheck(rod).misaligned(g)[0]
 
 
 def test_nothing_posted_near_a_grasp_judges_nothing():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from conftest import lying_cylinder_scene
+from conftest import lying_cylinder_scene, thin_rod_scene
 
 from model.checkpoint import WEIGHTS, load_checkpoint, save_checkpoint
 from model.contact_normals import PadCheck
@@ -201,6 +201,23 @@ def test_antipodal_check_drops_exactly_the_grasps_whose_fingers_land_on_a_seen_s
     top_k = int(np.flatnonzero(misaligned)[0]) + 5  # far enough down the ranking that some are dropped
     checked = detector.detect(scene, top_k=top_k, antipodal_check=True)
     np.testing.assert_allclose(checked.grasps.position, ranked[np.flatnonzero(~misaligned)[:top_k]].position, atol=1e-9)
+
+
+def test_antipodal_check_judges_the_objects_not_the_table(detector):
+    # Cropped above the table, or with the table as a keep-out box, the test sees the rod's points only: the
+    # table's would tilt the rod's edge normals and judge sides by what lies beyond on the table
+    # (test_contact_normals).
+    scene, rod = thin_rod_scene()
+    crop = {"workspace": ([-0.15, -0.15, 0.002], [0.15, 0.15, 0.3])}
+    table = {"keep_out": [([-0.15, -0.15, -1.0], [0.15, 0.15, 0.002])]}
+    for options in (crop, table):
+        ranked = detector.detect(scene, top_k=400, **options).grasps
+        misaligned = PadCheck(rod).misaligned(ranked)
+        if options is crop:
+            assert (misaligned != PadCheck(scene).misaligned(ranked)).any(), "the scene should tell the two apart"
+        top_k = int(np.flatnonzero(misaligned)[0]) + 5
+        checked = detector.detect(scene, top_k=top_k, antipodal_check=True, **options).grasps
+        np.testing.assert_allclose(checked.position, ranked[np.flatnonzero(~misaligned)[:top_k]].position, atol=1e-9)
 
 
 @pytest.mark.parametrize(

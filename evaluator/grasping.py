@@ -48,8 +48,10 @@ CLEARANCE = 0.006
 # How an attempt asks for grasps (protocol_params). 2: the service's collision check keeps COLLISION_MARGIN, and
 # --clear-environment gives it keep-out boxes (detect_options); 3: the check keeps --clearance instead, and an attempt
 # asks again with COLLISION_MARGIN when nothing keeps it (attempt); 4: the service's antipodal test drops grasps
-# whose fingers would land on a seen slope beyond the friction cone (--antipodal-check, on by default)
-PROTOCOL = 4
+# whose fingers would land on a seen slope beyond the friction cone (--antipodal-check, on by default); 5: that test
+# judges the objects' points only (the workspace crop less the keep-out boxes), not the table beside them. The
+# service changed, not the request: the number tells a protocol-4 folder from one made since.
+PROTOCOL = 5
 # m: --clear-environment's keep-out boxes are a tray's walls grown by this, so every point seen on a wall
 # (depth quantisation puts some 0.7 mm off its face) lies in one
 FIXTURE_MARGIN = 0.0015
@@ -176,7 +178,8 @@ def protocol_params(args) -> dict:
     """The run parameters of how an attempt asks for and filters grasps, so a folder never mixes two ways:
     PROTOCOL (folders without it were run before protocol 2), --clear-environment, --clearance,
     --antipodal-check and --camera-position. --no-antipodal-check asks as protocol 3 did, and is
-    recorded as protocol 3, so protocol 3's folders still resume."""
+    recorded as protocol 3, so protocol 3's folders still resume. Protocol 4's folders do not: the
+    service's test they were run with is gone."""
     clearance = CLEARANCE if getattr(args, "clearance", None) is None else float(args.clearance)
     antipodal = bool(getattr(args, "antipodal_check", True))
     params = {

@@ -114,7 +114,9 @@ class DetectOptions(BaseModel):
         description="Drop grasps where the posted points show a finger landing on a surface that leans more than "
         "the fingers' friction cone (mu 0.5: 26.6°) off the closing axis, such as off-centre on a round body or "
         "on a cone's slope: the squeeze would push the object out of the hand. A finger's side is judged where "
-        "the seen surface goes on beyond its contact; sides the view did not see are not. Default: no such test.",
+        "the seen surface goes on beyond its contact; sides the view did not see are not. Only the objects' points "
+        "are judged: those in the workspace box and in no keep_out box (a table seen beside a thin object would "
+        "tilt its edge's normals). Default: no such test.",
     )
     max_opening: float | None = Field(
         None,

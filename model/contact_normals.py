@@ -7,20 +7,20 @@ cone's slope, on a rim's corner) and it stays on the table when the hand lifts. 
 clutter scenes this is most drops: the contacts of a dropped grasp lean past the cone, those of a held
 one almost never do (scripts/replay_clutter.py measures both).
 
-For each grasp and each finger, the points between the open fingers that the closing finger meets
-first are those within CONTACT_BAND of the extreme y (along the closing axis) on its side. The side is
-judged only where the seen surface goes on outwards from there: a point next to the pad (within
-NORMAL_RADIUS of its footprint) lies between OUTWARD_SEEN and NORMAL_RADIUS farther out along the
-closing axis. Then the finger lands on a slope that widens beyond it, and the slope was seen. Where
-nothing seen lies beyond (a face square to the pad, or the rim of what one view saw, with a face
-nobody saw behind it), nothing is known against the grasp. A point's surface normal is the axis of
-least spread of its neighbours within NORMAL_RADIUS. The points are the objects' (the detector gives the
-workspace crop less the keep-out boxes): a table seen densely beside a thin object would tilt its edge
-normals past the cone and, lying beyond the edge, make a side judged that the object's own points leave
-unjudged. A seen surface nearly parallel to the closing
-axis (|cos| below SLIDING_COS) is not where the finger lands: the pad slides along it (a box's top
-face, where the pad's edge crosses it) and meets whatever lies beyond, unseen. A judged finger's
-alignment is the median |cos| between the closing axis and the normals of its other contacts.
+For each grasp and each finger, the points between the open fingers that the closing finger meets first
+are those within CONTACT_BAND of the extreme y (along the closing axis) on its side. The side is judged
+only where the seen surface goes on outwards from there: a point next to the pad (within NORMAL_RADIUS
+of its footprint) lies between OUTWARD_SEEN and NORMAL_RADIUS farther out along the closing axis. Then
+the finger lands on a slope that widens beyond it, and the slope was seen. Where nothing seen lies
+beyond (a face square to the pad, or the rim of what one view saw, with a face nobody saw behind it),
+nothing is known against the grasp. A point's surface normal is the axis of least spread of its
+neighbours within NORMAL_RADIUS. The points are the objects' (the detector gives the workspace crop less
+the keep-out boxes): a table seen densely beside a thin object would tilt its edge normals past the cone
+and, lying beyond the edge, make a side judged that the object's own points leave unjudged. A seen
+surface nearly parallel to the closing axis (|cos| below SLIDING_COS) is not where the finger lands: the
+pad slides along it (a box's top face, where the pad's edge crosses it) and meets whatever lies beyond,
+unseen. A judged finger's alignment is the median |cos| between the closing axis and the normals of its
+other contacts.
 """
 
 from __future__ import annotations

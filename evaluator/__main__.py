@@ -135,10 +135,11 @@ def _protocol(p):
     )
     p.add_argument(
         "--camera-position",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=True,
         help="post the camera's position with each cloud, so that the service also drops grasps whose fingers "
         "sweep through space just behind a surface the camera saw (its camera_position: where a hidden "
-        "neighbour may be); recorded in run.json, not part of the headline protocol",
+        "neighbour may be; protocol 6); --no-camera-position asks as protocol 5 did",
     )
     p.add_argument(
         "--antipodal-check",

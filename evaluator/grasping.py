@@ -50,8 +50,10 @@ CLEARANCE = 0.006
 # asks again with COLLISION_MARGIN when nothing keeps it (attempt); 4: the service's antipodal test drops grasps
 # whose fingers would land on a seen slope beyond the friction cone (--antipodal-check, on by default); 5: that test
 # judges the objects' points only (the workspace crop less the keep-out boxes), not the table beside them. The
-# service changed, not the request: the number tells a protocol-4 folder from one made since.
-PROTOCOL = 5
+# service changed, not the request: the number tells a protocol-4 folder from one made since. 6: the camera's
+# position goes with each cloud, so the service also drops grasps whose fingers sweep the space just behind a
+# seen surface (--camera-position, on by default; --no-camera-position asks as protocol 5 did).
+PROTOCOL = 6
 # m: --clear-environment's keep-out boxes are a tray's walls grown by this, so every point seen on a wall
 # (depth quantisation puts some 0.7 mm off its face) lies in one
 FIXTURE_MARGIN = 0.0015
@@ -177,19 +179,21 @@ class Attempt:
 def protocol_params(args) -> dict:
     """The run parameters of how an attempt asks for and filters grasps, so a folder never mixes two ways:
     PROTOCOL (folders without it were run before protocol 2), --clear-environment, --clearance,
-    --antipodal-check and --camera-position. --no-antipodal-check asks as protocol 3 did, and is
-    recorded as protocol 3, so protocol 3's folders still resume. Protocol 4's folders do not: the
-    service's test they were run with is gone."""
+    --antipodal-check and --camera-position. Each flag left off asks, and records, exactly what the
+    earlier protocol's folders hold, so they still resume: --no-camera-position protocol 5, and also
+    --no-antipodal-check protocol 3. Protocol 4's folders do not: the service's test they were run
+    with is gone."""
     clearance = CLEARANCE if getattr(args, "clearance", None) is None else float(args.clearance)
     antipodal = bool(getattr(args, "antipodal_check", True))
+    camera = bool(getattr(args, "camera_position", True))
     params = {
-        "protocol": PROTOCOL if antipodal else 3,
+        "protocol": (PROTOCOL if camera else 5) if antipodal else 3,
         "clear_environment": bool(args.clear_environment),
         "clearance": clearance,
     }
     if antipodal:
         params["antipodal_check"] = True
-    if getattr(args, "camera_position", False):  # only when on, so folders made without it still resume
+    if camera:  # only when on, so folders made without it still resume
         params["camera_position"] = True
     return params
 

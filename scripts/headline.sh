@@ -9,8 +9,8 @@
 # TASKS picks single, clutter or both; choosing between checkpoints on more clutter scenes than the
 # headline's (README "Headline figures"), e.g. for SEED in 11 12 13:
 #   TASKS=clutter SETS=val SCENES=50 SEED=$SEED OUT=runs/cand/seed$SEED CHECKPOINT=DIR bash scripts/headline.sh
-# EVAL_FLAGS adds flags to every evaluator run, e.g. EVAL_FLAGS=--camera-position (docs/results-history.md,
-# "The occlusion test").
+# EVAL_FLAGS adds flags to every evaluator run, e.g. EVAL_FLAGS=--no-camera-position asks as protocol 5 did
+# (docs/results-history.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}

@@ -54,10 +54,10 @@ def test_card_simulation_stores_the_headline_rates_of_this_checkpoint_only(check
     for name, k in (("val", 9), ("heldout", 6)):
         (run / name).mkdir(parents=True)
         (run / name / "summary.json").write_text(json.dumps(summary(weights, k, 10)))
-        (run / name / "run.json").write_text(json.dumps({"single": {"protocol": 5}, "clutter": {"protocol": 5}}))
+        (run / name / "run.json").write_text(json.dumps({"single": {"protocol": 6}, "clutter": {"protocol": 6}}))
     res = run_card_simulation(run, checkpoint)
     assert res.returncode == 0, res.stderr
-    assert "evaluator protocol 5;" in json.loads((checkpoint / "model_card.json").read_text())["simulation"]["note"]
+    assert "evaluator protocol 6;" in json.loads((checkpoint / "model_card.json").read_text())["simulation"]["note"]
     rows = json.loads((checkpoint / "model_card.json").read_text())["simulation"]["rows"]
     assert [r["single_success"] for r in rows] == ["90.0% (9/10, CI 50.0-90.0%)", "60.0% (6/10, CI 50.0-90.0%)"]
     assert rows[1]["objects"].startswith("public held-out") and rows[0]["cleared"] == "75.0%"

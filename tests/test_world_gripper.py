@@ -204,15 +204,20 @@ def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_ke
         "clear_environment": False,
         "clearance": CLEARANCE,
         "antipodal_check": True,
+        "camera_position": True,
     }
     assert protocol_params(argparse.Namespace(clear_environment=True, clearance=0.01))["clearance"] == 0.01
-    # --no-antipodal-check asks as protocol 3 did, and records exactly what protocol 3's folders hold.
-    assert protocol_params(argparse.Namespace(clear_environment=True, clearance=None, antipodal_check=False)) == {
+    # --no-camera-position asks as protocol 5 did, and --no-antipodal-check too as protocol 3 did: each records
+    # exactly what that protocol's folders hold, so they still resume.
+    no_camera = argparse.Namespace(clear_environment=True, clearance=None, antipodal_check=True, camera_position=False)
+    assert protocol_params(no_camera) == {
+        "protocol": 5,
+        "clear_environment": True,
+        "clearance": CLEARANCE,
+        "antipodal_check": True,
+    }
+    assert protocol_params(argparse.Namespace(**{**vars(no_camera), "antipodal_check": False})) == {
         "protocol": 3,
         "clear_environment": True,
         "clearance": CLEARANCE,
     }
-    # --camera-position is recorded only when on, so folders made before it existed still resume.
-    on = argparse.Namespace(clear_environment=True, clearance=None, camera_position=True)
-    assert protocol_params(on)["camera_position"] is True
-    assert "camera_position" not in protocol_params(argparse.Namespace(**{**vars(on), "camera_position": False}))

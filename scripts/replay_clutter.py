@@ -1,14 +1,16 @@
 """Replay clutter scenes of a results folder and say, for every executed grasp, what the records do not:
 how far the grasp lay from the target's centre of mass when it was tried, the target's mass, the torque
 its weight puts about the closing axis (what the pads' friction must resist: the twist of an off-centre
-grasp), how far the target turned and slid in the hand during the lift, and, after a drop or an empty
-grasp, which bodies touch the target and whether one rests on top of it.
+grasp), how far its own z axis leans from the vertical, how far the target turned and slid in the hand
+during the lift, and, after a drop or an empty grasp, which bodies touch the target and whether one
+rests on top of it.
 
     python scripts/replay_clutter.py --url http://127.0.0.1:8000 --out runs/headline/val [--scenes N]
 
 The service must run the checkpoint the folder was made with (checked); the replay is the same run
 (same seeds), so every attempt's outcome must equal the recorded one (checked, per scene). Prints one
-line per attempt and, at the end, the median grasp-to-centre distance by outcome.
+line per attempt, the target's name among its notes, and, at the end, the median grasp-to-centre
+distance by outcome.
 """
 
 from __future__ import annotations
@@ -91,8 +93,9 @@ def measured(execute, notes: list, lifts: list):
 
     def wrapped(hand, position, rotation, target):
         position, rotation = np.asarray(position, dtype=float), np.asarray(rotation, dtype=float).reshape(3, 3)
-        # PyBullet reports a base's pose at its centre of mass (its inertial frame)
-        com = np.array(p.getBasePositionAndOrientation(target, physicsClientId=hand.client)[0])
+        # PyBullet reports a base's pose at its centre of mass (its inertial frame: the object frame)
+        com, quat = p.getBasePositionAndOrientation(target, physicsClientId=hand.client)
+        com, own_z = np.array(com), np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)[:, 2]
         mass = p.getDynamicsInfo(target, -1, physicsClientId=hand.client)[0]
         lever = com - position
         closing = rotation[:, 1]
@@ -100,6 +103,8 @@ def measured(execute, notes: list, lifts: list):
             "com_distance": float(np.linalg.norm(lever)),
             "mass": mass,
             "closing_torque": float(abs(np.cross(lever, [0, 0, -9.81 * mass]) @ closing)),
+            # its own z axis from the vertical: a generated shape's axis (a can's, a card's thickness)
+            "own_z_tilt_deg": float(np.degrees(np.arccos(min(1.0, abs(own_z[2]))))),
         }
         if hand.cloud is not None:  # what the points alone say of the same contacts (model.contact_normals)
             grasp = Grasps(position[None], rotation[None], np.zeros(1), np.zeros(1))
@@ -170,7 +175,9 @@ def main() -> int:
         replayed, recorded = [a["reason"] for a in out["attempts"]], [a["reason"] for a in r["attempts"]]
         if replayed != recorded:
             raise SystemExit(f"{key}: the replay differs from the record ({replayed} against {recorded})")
-        for note in notes[start:]:
+        executed = [a for a in out["attempts"] if a.get("grasp_executed")]  # one note each, in order
+        for note, attempt in zip(notes[start:], executed, strict=True):
+            note["object"] = attempt["object"]
             distances[note["reason"]].append(note["com_distance"])
             print(key, json.dumps(note), flush=True)
     for reason, d in sorted(distances.items()):

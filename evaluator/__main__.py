@@ -147,7 +147,7 @@ def _protocol(p):
         default=True,
         help="ask the service to drop grasps where the points show a finger landing on a surface that leans "
         "beyond the fingers' friction cone (its antipodal_check; protocol 5, the objects' points judged; 4 judged "
-        "them all); --no-antipodal-check asks as protocol 3 did",
+        "them all); --no-antipodal-check with --no-camera-position asks as protocol 3 did",
     )
 
 

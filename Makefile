@@ -47,7 +47,10 @@ TRAIN_MINUTES ?= 50
 TRAIN_SEED ?= 9
 TRAIN_LR ?= 2e-4
 INIT ?= model/checkpoints/default
-HELDOUT_DATA ?= datasets/heldout_v5
+# The public held-out set's labels, AP only (never trained on): with a labelling budget 10 times the training
+# set's, since at 50 per object AP counts the labels' gaps as the detector's false positives (docs/dataset.md)
+HELDOUT_DATA ?= datasets/heldout_v5_dense
+HELDOUT_LABELS ?= --label-param target_good=3000 --label-param max_rounds=100 --label-param physics_good=500
 BUILD := OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0
 dataset: setup
 	$(BUILD) --objects $(OBJECTS) --scenes $(SCENES)
@@ -55,7 +58,7 @@ dataset: setup
 	test "$(TIN_SCENES)" = 0 || $(BUILD) --objects $(TIN_OBJECTS) --scenes $(TIN_SCENES)
 	test "$(MUG_SCENES)" = 0 || $(BUILD) --objects $(MUG_OBJECTS) --scenes $(MUG_SCENES)
 	OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(HELDOUT_DATA) --objects heldout --split val \
-		--workers 2 --seed 0
+		--workers 2 --seed 0 $(HELDOUT_LABELS)
 
 # Fine-tunes the previous checkpoint on objects and scenes, with 1-2 fused views per cloud (the evaluator posts one).
 train: setup-dev

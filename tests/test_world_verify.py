@@ -40,19 +40,31 @@ QUICK = LabelParams(
 )
 
 
-@pytest.fixture(scope="module")
-def house(tmp_path_factory):
-    """(model, pose at rest on the table, cache folder) of the house object."""
-    root = tmp_path_factory.mktemp("house")
-    h = WALL / 2
-    box = [(x, y, z) for x in (-h, h) for y in (-h, h) for z in (0.0, WALL)]
-    ridge = [(x, 0.0, WALL + RIDGE) for x in (-h, h)]
-    trimesh.convex.convex_hull(np.array(box + ridge)).export(root / "house.obj")
+def _convex_object(tmp_path_factory, name: str, corners: list):
+    """(model, pose at rest on the table, cache folder) of the convex hull of corners."""
+    root = tmp_path_factory.mktemp(name)
+    trimesh.convex.convex_hull(np.array(corners)).export(root / f"{name}.obj")
     mp = pytest.MonkeyPatch()
     mp.setenv("GDN_WORLD_CACHE", str(root / "cache"))
     model = objects.load_object(objects.folder_objects(root, scale=1.0)[0])
     pose = np.array([0.0, 0.0, -model.mesh.bounds[0, 2], 0, 0, 0, 1])  # upright, bottom on the table
-    yield model, pose, root / "cache"
+    return (model, pose, root / "cache"), mp
+
+
+BOX = [(x, y, z) for x in (-WALL / 2, WALL / 2) for y in (-WALL / 2, WALL / 2) for z in (0.0, WALL)]
+
+
+@pytest.fixture(scope="module")
+def house(tmp_path_factory):
+    made, mp = _convex_object(tmp_path_factory, "house", BOX + [(x, 0.0, WALL + RIDGE) for x in (-WALL / 2, WALL / 2)])
+    yield made
+    mp.undo()
+
+
+@pytest.fixture  # per test: undoing it gives the house's cache folder back to the tests after it
+def cube(tmp_path_factory):
+    made, mp = _convex_object(tmp_path_factory, "cube", BOX)
+    yield made
     mp.undo()
 
 
@@ -124,6 +136,26 @@ def test_physics_labels_are_seeded_and_judged_by_physics(house):
         assert not any(world.execute(a.grasps.position[i], a.grasps.rotation[i]).success for i in bad)
     c = verify_labels(model, pose, candidates, replace(QUICK, seed=4))
     assert not np.array_equal(c.grasps.position, a.grasps.position)
+
+
+def test_undecided_candidates_fill_the_budget_only_with_grasps_that_hold(cube):
+    model, pose, _ = cube
+    on = replace(QUICK, judge_undecided=True, target_good=200, physics_good=60)
+    off = replace(on, judge_undecided=False)
+    # Off, nothing changes: the same candidates, the same keys as before the field existed.
+    assert "judge_undecided" not in off.to_dict() and on.to_dict()["judge_undecided"] is True
+    cand_on, cand_off = label_object(model, pose, on), label_object(model, pose, off)
+    np.testing.assert_array_equal(cand_on.grasps.position, cand_off.grasps.position)
+    assert len(cand_off.undecided) == 0 and len(cand_on.undecided) > 50
+    a, b = verify_labels(model, pose, cand_on, on), verify_labels(model, pose, cand_off, off)
+    assert b.n_good < on.physics_good  # the analytic good candidates left budget over
+    # The good labels gained are undecided candidates that hold again; the bad labels are unchanged.
+    undecided = {tuple(np.round(p, 9)) for p in cand_on.undecided.position}
+    gained = [i for i in np.flatnonzero(a.good) if tuple(np.round(a.grasps.position[i], 9)) in undecided]
+    assert len(gained) == a.n_good - b.n_good > 0
+    np.testing.assert_array_equal(a.grasps.position[~a.good], b.grasps.position[~b.good])
+    with GraspWorld(model, pose, *light_execution(on)) as world:
+        assert all(world.execute(a.grasps.position[i], a.grasps.rotation[i]).success for i in gained)
 
 
 def test_label_cache_is_read_back_and_keyed_by_version_and_physics(house, monkeypatch):

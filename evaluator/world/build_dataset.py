@@ -53,7 +53,7 @@ def build_params(args) -> dict:
         "n_views": args.views,
         "max_points_per_view": args.max_view_points,
         "depth_noise_sigma_at_1m": args.noise,
-        "labels": asdict(replace(label_params(args.label_param), seed=0))
+        "labels": replace(label_params(args.label_param), seed=0).to_dict()
         | {"labeller_version": LABELLER_VERSION, "seed": "per object: object_seed(seed, name)"},
         "intrinsics": camera.DEFAULT_INTRINSICS.to_dict(),
         "view_sampling": asdict(camera.ViewSampling()),

@@ -33,6 +33,9 @@ full execution, bench/bench_labels.py --agreement):
   then analytic bad candidates that fail at their own pose;
 - dropped (neither): a good candidate that holds at its pose but fails a perturbed one (fragile),
   and an analytic bad candidate that holds (physics says it is not bad).
+With `judge_undecided` the candidates the analytic test leaves undecided are tried too, after the
+analytic good ones and only for what they left of the `physics_good` budget, and held in the same
+way to become good labels (ones that fail are not kept).
 Candidates are tried in a seeded random order until `physics_good` good and `physics_bad` bad
 labels are found or the candidates run out. `object_labels` is the labeller (analytic, then
 physics when on); `cached_labels` caches it per object, pose, parameters, gripper, physics
@@ -43,7 +46,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -114,10 +117,22 @@ class LabelParams:
     sim_close_settle: float = 0.1  # s the fingers squeeze after their longest travel (from the maximum opening)
     sim_hold_time: float = 0.5  # s
     sim_solver_iterations: int = 50
+    # Physics also judges the candidates the antipodal test leaves undecided (neither good nor
+    # bad), after the analytic good ones and only while fewer than physics_good of those held: on
+    # meshes where few analytic good candidates clear their perturbed poses (the held-out lego)
+    # physics holds grasps with contacts 25-35 degrees off the closing line that the test never
+    # proposes. Off by default: the training datasets' labels were made without it.
+    judge_undecided: bool = False
     seed: int = 0
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The parameters as stored and hashed; a field added after labels were stored is left out
+        at its default, so those labels keep their keys (their store entries stay valid)."""
+        d = asdict(self)
+        return {k: v for k, v in d.items() if not (k in _ADDED_FIELDS and v == _ADDED_FIELDS[k])}
+
+
+_ADDED_FIELDS = {"judge_undecided": False}  # field: its default (LabelParams.to_dict)
 
 
 @dataclass
@@ -126,6 +141,9 @@ class Labels:
     good: np.ndarray  # (G,) bool
     n_candidates: int  # candidates sampled in all (before rejection)
     n_executed: int = 0  # grasp executions in physics that decided these labels
+    # Analytic candidates neither good nor bad, for physics to judge (label_object keeps them
+    # only with LabelParams.judge_undecided; never stored)
+    undecided: Grasps = field(default_factory=Grasps.empty)
 
     @property
     def n_good(self) -> int:
@@ -256,7 +274,8 @@ def _feasible(points, g: Grasps, params: LabelParams, gripper: GripperSpec, tabl
 
 
 def _label_batch(points, normals, g: Grasps, params: LabelParams, gripper: GripperSpec, table_z: float | None):
-    """Full check of candidate hands and their antipodal labels."""
+    """Full check of candidate hands: the feasible ones and their good and bad masks (a hand
+    neither good nor bad is undecided)."""
     g = _feasible(points, g, params, gripper, table_z)
     # Contacts: the outermost enclosed points on each side and the patches behind them.
     coords = grasp_frame_coordinates(points, g)
@@ -284,12 +303,10 @@ def _label_batch(points, normals, g: Grasps, params: LabelParams, gripper: Gripp
 
     narrow = np.minimum(span(left), span(right)) < params.bad_max_patch
     bad = (worst <= np.cos(np.arctan(params.bad_mu))) & narrow & ~good
-    decided = good | bad
     g.width = ymax - ymin
     # score: the larger of the two contact angles to the closing line, degrees (for analysis)
     g.score = np.rad2deg(np.arccos(np.clip(worst, -1, 1)))
-    keep = np.flatnonzero(decided)
-    return (g[keep] if len(keep) else Grasps.empty()), good[keep]
+    return g, good, bad
 
 
 def _surface(model: ObjectModel, pose: np.ndarray | None, params: LabelParams) -> tuple[np.ndarray, np.ndarray]:
@@ -314,7 +331,7 @@ def label_object(
     pts, nrm = _surface(model, pose, params)
     if pose is None:
         table_z = None
-    goods, bads, n_cand, n_good, n_bad = [], [], 0, 0, 0
+    goods, bads, undecided, n_cand, n_good, n_bad = [], [], [], 0, 0, 0
     for _ in range(params.max_rounds):
         # Once there are enough bad grasps, tilt less: the candidates are then mostly antipodal
         # (only what is sampled changes; the test stays the same). Not earlier: bad labels from
@@ -327,12 +344,14 @@ def label_object(
         # there are enough of both classes.
         g = _feasible(pts[: params.n_coarse], g, params, gripper, table_z)
         for start in range(0, len(g), params.batch):
-            b, good = _label_batch(
+            b, good, bad = _label_batch(
                 pts, nrm, g[np.arange(start, min(start + params.batch, len(g)))], params, gripper, table_z
             )
             goods.append(b[np.flatnonzero(good)])
-            bads.append(b[np.flatnonzero(~good)])
-            n_good, n_bad = n_good + int(good.sum()), n_bad + int((~good).sum())
+            bads.append(b[np.flatnonzero(bad)])
+            if params.judge_undecided:
+                undecided.append(b[np.flatnonzero(~good & ~bad)])
+            n_good, n_bad = n_good + int(good.sum()), n_bad + int(bad.sum())
             if n_good >= params.target_good and n_bad >= params.max_bad:
                 break
         if n_good >= params.target_good:
@@ -343,7 +362,10 @@ def label_object(
     if len(bad_g) > params.max_bad:
         bad_g = bad_g[np.sort(rng.choice(len(bad_g), params.max_bad, replace=False))]
     grasps = Grasps.concatenate([good_g, bad_g])
-    return Labels(grasps, np.arange(len(grasps)) < len(good_g), n_cand)
+    open_g = Grasps.concatenate(undecided)
+    if len(open_g) > params.target_good:
+        open_g = open_g[np.sort(rng.choice(len(open_g), params.target_good, replace=False))]
+    return Labels(grasps, np.arange(len(grasps)) < len(good_g), n_cand, undecided=open_g)
 
 
 def verify_labels(
@@ -357,7 +379,8 @@ def verify_labels(
     from .verify import GraspWorld, light_execution, verify_grasps
 
     rng = np.random.default_rng([params.seed, 1])  # a stream of its own, apart from the sampling's
-    g, k = candidates.grasps, params.perturbations
+    n_decided, k = len(candidates.grasps), params.perturbations
+    g = Grasps.concatenate([candidates.grasps, candidates.undecided])  # undecided ones after the decided
     clear = _clear_when_perturbed(model, pose, g, np.flatnonzero(candidates.good), params, gripper)
     good_order = rng.permutation(clear)
     bad_order = rng.permutation(np.flatnonzero(~candidates.good))
@@ -387,6 +410,12 @@ def verify_labels(
             return found, failed
 
         held, failed = run(good_order, k, params.physics_good, k + 1)
+        if len(held) < params.physics_good and len(candidates.undecided):
+            # Undecided candidates fill what the analytic good ones left of the budget; one that
+            # fails is not kept as bad (the bad class stays what looked good or clearly bad).
+            undecided = np.arange(n_decided, len(g))
+            open_order = rng.permutation(_clear_when_perturbed(model, pose, g, undecided, params, gripper))
+            held += run(open_order, k, params.physics_good - len(held), k + 1)[0]
         failed += run(bad_order, 0, params.physics_bad - len(failed), 0)[0]
     keep = held[: params.physics_good] + failed[: params.physics_bad]
     good = np.arange(len(keep)) < min(len(held), params.physics_good)

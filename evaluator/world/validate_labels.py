@@ -3,6 +3,7 @@
     python -m evaluator.world.validate_labels --split val --limit 10 --per-class 20 --workers 2
     python -m evaluator.world.validate_labels --split val --limit 10 --label-param physics=false   # analytic only
     python -m evaluator.world.validate_labels --dataset tests/data/tiny_dataset --per-class 20
+    python -m evaluator.world.validate_labels --dataset datasets/val40_open --new-against datasets/val40_dense
 
 Each object rests alone on the table in the pose its labels were made for (verify.GraspWorld);
 each sampled label is executed once by the evaluator's own execution (SimGripper, the default
@@ -11,8 +12,10 @@ offset drawn uniformly in a ball of radius --offset-mm and turned by an angle un
 [0, --tilt-deg] about a random axis, from a seed stream apart from the labeller's (0 and 0: the
 label's own pose). Prints each class's success rate with its 95% Wilson interval and checks the
 bars of issue 16: good >= 95%, bad <= 30% (exit status 1 when a bar is missed). Labels come from a
-dataset folder (--dataset) or are made by the current labeller (cached; --label-param as for
-build_dataset) for objects of the committed split; objects run in parallel over --workers.
+dataset folder (--dataset, of any --objects source) or are made by the current labeller (cached;
+--label-param as for build_dataset) for random_urdfs objects of the committed split; objects run in
+parallel over --workers. --new-against DIR keeps only the labels DIR lacks, so a labeller change's
+additions are judged apart from what it kept (a class with none has 0 trials and meets its bar).
 """
 
 from __future__ import annotations
@@ -35,18 +38,21 @@ GOOD_BAR, BAD_BAR = 0.95, 0.30
 
 
 def _jobs(args) -> list[tuple]:
-    """(args, name, dataset file or None) per object, in order."""
-    from . import objects
+    """(args, name, spec, dataset file or None) per object, in order."""
+    from . import objects, sources
 
     if args.dataset:
         manifest = json.loads((Path(args.dataset) / "manifest.json").read_text())
-        if manifest["params"]["objects"] != "random_urdfs":
-            raise SystemExit("--dataset: only random_urdfs datasets name their meshes by object name here")
-        return [(args, e["name"], str(Path(args.dataset) / e["file"])) for e in manifest["objects"][: args.limit]]
-    return [(args, name, None) for name in objects.split_names(args.split)[: args.limit]]
+        specs, _ = sources.select(manifest["params"]["objects"], scale=manifest["params"].get("scale"))
+        return [
+            (args, e["name"], specs[e["name"]], str(Path(args.dataset) / e["file"]))
+            for e in manifest["objects"][: args.limit]
+        ]
+    specs = {s.name: s for s in objects.random_urdfs_objects()}
+    return [(args, name, specs[name], None) for name in objects.split_names(args.split)[: args.limit]]
 
 
-def _labels(args, name: str, file: str | None):
+def _labels(args, name: str, spec, file: str | None):
     """(model, pose, positions, rotations, good) of one object."""
     from model.seeding import object_seed
 
@@ -54,11 +60,16 @@ def _labels(args, name: str, file: str | None):
     from .build_dataset import label_params
     from .labels import cached_labels
 
-    model = objects.load_object({s.name: s for s in objects.random_urdfs_objects()}[name])
+    model = objects.load_object(spec)
     if file is not None:
         with np.load(file) as z:
             grasps = Grasps.from_npz(z, source=file)
-            return model, z["object_pose"], grasps.position, grasps.rotation, z["grasp_good"]
+            pos, rot, good = grasps.position, grasps.rotation, z["grasp_good"]
+            pose = z["object_pose"]
+        if args.new_against:
+            new = ~_labelled_in(Path(args.new_against) / "objects" / Path(file).name, pos, rot)
+            pos, rot, good = pos[new], rot[new], good[new]
+        return model, pose, pos, rot, good
     s = object_seed(args.seed, name)
     sc = scene.make_single_object_scene(model, seed=s)
     pose = sc.pose(sc.bodies[0])
@@ -67,14 +78,26 @@ def _labels(args, name: str, file: str | None):
     return model, pose, lab.grasps.position, lab.grasps.rotation, lab.good
 
 
+def _labelled_in(file: Path, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """(N,) bool: the grasp (pos, rot) is among file's labels (none when file is missing)."""
+    if not file.exists():
+        return np.zeros(len(pos), dtype=bool)
+    with np.load(file) as z:
+        other = Grasps.from_npz(z, source=str(file))
+    key = np.round(np.concatenate([other.position, other.rotation.reshape(-1, 9)], 1), 6)
+    known = {tuple(r) for r in key}
+    mine = np.round(np.concatenate([pos, rot.reshape(-1, 9)], 1), 6)
+    return np.array([tuple(r) in known for r in mine], dtype=bool)
+
+
 def validate_object(job) -> dict:
     """One object's executions: {"name", "good": [wins, n], "bad": [wins, n], "reasons": {...}}."""
     from model.seeding import object_seed
 
     from .verify import GraspWorld, perturbed
 
-    args, name, file = job
-    model, pose, pos, rot, good = _labels(args, name, file)
+    args, name, spec, file = job
+    model, pose, pos, rot, good = _labels(args, name, spec, file)
     # Its own stream: the labeller's perturbations come from default_rng([labeller seed, 1]).
     rng = np.random.default_rng([object_seed(args.seed, name), 2])
     row = {"name": name, "reasons": {"good": collections.Counter(), "bad": collections.Counter()}}
@@ -148,6 +171,12 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--tilt-deg", type=float, default=5.0, help="and turned by up to this about a random axis")
     add_label_param_argument(ap)
+    ap.add_argument(
+        "--new-against",
+        default=None,
+        metavar="DIR",
+        help="execute only the labels DIR's file of the same object lacks (a labeller change's additions)",
+    )
     ap.add_argument("--workers", type=int, default=1, help="processes (objects in parallel)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write the result as JSON here")
@@ -157,6 +186,8 @@ def main(argv=None) -> int:
         ap.error("--limit, --per-class and --workers must be positive")
     if args.offset_mm < 0 or args.tilt_deg < 0:
         ap.error("--offset-mm and --tilt-deg must not be negative")
+    if args.new_against and not args.dataset:
+        ap.error("--new-against compares a --dataset's labels with another folder's")
     if args.dataset and args.label_param:
         ap.error("--label-param applies to labels made now, not to a --dataset's")
     res = validate(args)

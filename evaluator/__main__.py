@@ -185,6 +185,12 @@ def _ap(p):
         help="points of the views sweep and of the headline AP (the model card's: 2048)",
     )
     p.add_argument("--clouds", type=int, default=1, help="clouds per object and setting (different view subsets)")
+    p.add_argument(
+        "--physics",
+        action="store_true",
+        help="also AP_P at the reference setting: a top-10 grasp is true when it holds in PyBullet at its pose "
+        "and 2 poses moved 5 mm and turned 5 degrees, as a good label must (no labels; a few s per cloud)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -264,7 +270,8 @@ def print_summary(summary: dict) -> None:
         a = summary["ap"]
         print(
             f"ap     : AP_H {a['overall']['ap_h']:.1%}, AP_E {a['overall']['ap_e']:.1%} "
-            f"over {a['overall']['clouds']} clouds "
+            + (f"AP_P (by physics) {a['overall']['ap_p']:.1%} " if "ap_p" in a["overall"] else "")
+            + f"over {a['overall']['clouds']} clouds "
             f"({a['reference']['views']} view(s), {a['reference']['points']} points)"
         )
 

@@ -13,6 +13,11 @@ The clouds come from a dataset folder (docs/contracts.md: world frame, table at 
 `up` is +z), read by model.data.GraspDataset: the validation objects of --dataset when given;
 otherwise the world's builder labels and renders the chosen objects (the validation split, or
 every object of --objects DIR, at most --max-objects) into OUT/dataset, resumably.
+With --physics the reference setting's clouds also get AP_P, AP with no labels: each of the top-10
+grasps is executed in PyBullet on the object alone at its dataset pose (the evaluator's own
+execution) at its pose and at PHYSICS_CHECK's perturbed ones, and is true when it holds at all of
+them, as a good label must (evaluator.world.labels). AP_H and AP_E count a grasp no label lies near
+as false, so they measure the labels' coverage as well as the detector; AP_P does not.
 Objects are taken in the manifest's order, as model.evaluate takes them. An object the dataset
 lacks (its build failed, e.g. it did not come to rest on the table) or cannot score (no view
 points or no good grasp) is a `dropped` record with the reason, listed in the summary. A cloud
@@ -30,11 +35,15 @@ from pathlib import Path
 import numpy as np
 
 from model.data import GraspDataset, ObjectRecord, object_cloud, read_object_file
-from model.metrics import ap_h_e
+from model.metrics import ap_h_e, ap_of_hits, ranked_top
+from model.seeding import object_seed
 
 from .client import GraspClient
 
 TASK = "ap"
+# --physics: a grasp is true when it holds at its own pose and at `perturbations` poses moved by
+# `offset_m` and turned by `tilt_deg` (the labeller's defaults for a good label, LabelParams).
+PHYSICS_CHECK = {"perturbations": 2, "offset_m": 0.005, "tilt_deg": 5.0}
 
 
 def settings(views: list[int], points: list[int], ref_views: int, ref_points: int) -> list[tuple[int, int]]:
@@ -92,6 +101,8 @@ def params(args) -> dict:
         "ref": [args.ref_views, args.ref_points],
         "clouds": args.clouds,
         "top_k": args.top_k,
+        # only when asked, so folders made without it keep their parameters (and resume)
+        **({"physics": PHYSICS_CHECK} if getattr(args, "physics", False) else {}),
     }
 
 
@@ -133,7 +144,30 @@ def setup(config: dict) -> dict:
         "top_k": config["top_k"],
         "min_points": int(info.get("min_points", 1)),
         "cache": OrderedDict(),
+        "physics": config.get("physics"),
+        "dataset": config.get("dataset"),
+        "models": None,  # object_sets.ModelCache of the dataset's objects, made on first use
     }
+
+
+def _physics_held(ctx: dict, spec: dict, ranked) -> np.ndarray:
+    """(K,) bool per ranked grasp: it held at its own pose and at every perturbed one (PHYSICS_CHECK)."""
+    from .object_sets import ModelCache
+    from .world import sources
+    from .world.verify import GraspWorld, verify_grasps
+
+    if ctx["models"] is None:
+        manifest = json.loads((Path(ctx["dataset"]) / "manifest.json").read_text())["params"]
+        ctx["models"] = ModelCache(sources.select(manifest["objects"], scale=manifest.get("scale"))[0], size=4)
+    with np.load(spec["file"]) as z:
+        pose = z["object_pose"]
+    check = ctx["physics"]
+    rng = np.random.default_rng(object_seed(spec["seed"], spec["key"]))
+    with GraspWorld(ctx["models"].get(spec["object"]), pose) as world:
+        held = verify_grasps(
+            world, ranked.position, ranked.rotation, check["perturbations"], check["offset_m"], check["tilt_deg"], rng
+        )
+    return held == check["perturbations"] + 1
 
 
 def _load(ctx: dict, path: str) -> ObjectRecord:
@@ -157,12 +191,14 @@ def run_trial(ctx: dict, spec: dict) -> dict:
     obj = _load(ctx, spec["file"])
     cloud, view_ids = trial_cloud(obj, spec)
     record = {"view_ids": view_ids, "points_sent": len(cloud), "n_ground_truth": len(obj.good), "timings": {}}
+    physics = bool(ctx["physics"]) and spec["reference"]
     if len(cloud) < ctx["min_points"]:
         return {
             **record,
             "outcome": "ok",
             "ap_h": 0.0,
             "ap_e": 0.0,
+            **({"ap_p": 0.0, "physics_held": []} if physics else {}),
             "n_grasps": 0,
             "reason": "cloud below the model's minimum point count (AP 0)",
         }
@@ -174,6 +210,11 @@ def run_trial(ctx: dict, spec: dict) -> dict:
         "server": det.server_timings,
         "score_s": time.perf_counter() - t0 - det.latency_s,
     }
+    if physics:
+        t1 = time.perf_counter()
+        held = _physics_held(ctx, spec, ranked_top(det.grasps))
+        record |= {"ap_p": ap_of_hits(held), "physics_held": held.tolist()}
+        record["timings"]["physics_s"] = time.perf_counter() - t1
     return {
         **record,
         "outcome": "ok",
@@ -193,15 +234,14 @@ def summarize(records: list[dict]) -> dict:
     for r in ok:
         by_setting[(r["views"], r["points"])].append(r)
 
+    def means(rs):
+        out = {k: float(np.mean([r[k] for r in rs])) for k in ("ap_h", "ap_e")}
+        judged = [r["ap_p"] for r in rs if "ap_p" in r]  # --physics: the reference setting's clouds
+        return out | ({"ap_p": float(np.mean(judged)), "physics_clouds": len(judged)} if judged else {})
+
     def row(v, n):
         rs = by_setting[(v, n)]
-        return {
-            "views": v,
-            "points": n,
-            "ap_h": float(np.mean([r["ap_h"] for r in rs])),
-            "ap_e": float(np.mean([r["ap_e"] for r in rs])),
-            "clouds": len(rs),
-        }
+        return {"views": v, "points": n, **means(rs), "clouds": len(rs)}
 
     refs = {(r["views"], r["points"]) for r in records if r.get("reference")}
     ref = refs.pop() if refs else (0, 0)
@@ -218,14 +258,7 @@ def summarize(records: list[dict]) -> dict:
         # the sweeps: every setting that shares the reference's points (Table 3) or views (Table 4)
         "views": [row(v, n) for v, n in sorted(by_setting) if n == ref[1]],
         "points": [row(v, n) for v, n in sorted(by_setting) if v == ref[0]],
-        "per_object": {
-            k: {
-                "ap_h": float(np.mean([r["ap_h"] for r in v])),
-                "ap_e": float(np.mean([r["ap_e"] for r in v])),
-                "clouds": len(v),
-            }
-            for k, v in sorted(per_object.items())
-        },
+        "per_object": {k: {**means(v), "clouds": len(v)} for k, v in sorted(per_object.items())},
         "errors": sum(r["outcome"] == "error" for r in records),
         # objects the dataset lacks, so not in the figures above (model.evaluate lacks them too)
         "dropped": {r["object"]: r["reason"] for r in records if r["outcome"] == "dropped"},

@@ -384,6 +384,12 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
             f"Reference setting ({a['reference']['views']} view(s), {a['reference']['points']} points): "
             f"AP_H {_pct(a['overall']['ap_h'])}, AP_E {_pct(a['overall']['ap_e'])} "
             f"over {a['overall']['clouds']} clouds; {a['errors']} error(s)."
+            + (
+                f" AP_P {_pct(a['overall']['ap_p'])}: the same AP with a grasp true when it holds in physics at its "
+                "pose and 2 perturbed ones (5 mm, 5°), as a good label must; no labels."
+                if "ap_p" in a["overall"]
+                else ""
+            )
         )
         for sweep, label, caption in (
             ("views", "fused views", "Table 3: AP against the number of views"),
@@ -395,9 +401,13 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
                     ["views", "points", "AP_H", "AP_E", "clouds"],
                     [[r["views"], r["points"], _pct(r["ap_h"]), _pct(r["ap_e"]), r["clouds"]] for r in a[sweep]],
                 )
+        physics = "ap_p" in a["overall"]
         doc.table(
-            ["object", "AP_H", "AP_E"],
-            [[k, _pct(v["ap_h"]), _pct(v["ap_e"])] for k, v in sorted(a["per_object"].items())],
+            ["object", "AP_H", "AP_E"] + (["AP_P"] if physics else []),
+            [
+                [k, _pct(v["ap_h"]), _pct(v["ap_e"])] + ([_pct(v.get("ap_p", 0.0))] if physics else [])
+                for k, v in sorted(a["per_object"].items())
+            ],
         )
         _reasons_table(doc, a["reasons"])
 

@@ -34,16 +34,25 @@ def true_positives(
     return tp
 
 
+def ranked_top(detections: Grasps, top: int = 10) -> Grasps:
+    """The detections AP scores: the `top` best by score."""
+    return detections.sorted_by_score()[:top] if len(detections) else detections
+
+
+def ap_of_hits(hits: np.ndarray, top: int = 10) -> float:
+    """AP of ranked detections whose true positives are `hits` (best first): the mean over k = 1..top
+    of precision@k, dividing by k even when fewer than k came back."""
+    padded = np.zeros(top)
+    padded[: len(hits)] = np.asarray(hits, dtype=bool)[:top]
+    return float(np.mean(np.cumsum(padded) / np.arange(1, top + 1)))
+
+
 def average_precision(
     detections: Grasps, ground_truth: Grasps, max_distance: float, max_angle_deg: float, top: int = 10
 ) -> float:
     """The paper's AP for one cloud; detections need not be sorted (they are ranked here)."""
-    ranked = detections.sorted_by_score()[:top] if len(detections) else detections
-    tp = true_positives(ranked, ground_truth, max_distance, max_angle_deg)
-    hits = np.zeros(top)
-    hits[: len(tp)] = tp
-    k = np.arange(1, top + 1)
-    return float(np.mean(np.cumsum(hits) / k))
+    ranked = ranked_top(detections, top)
+    return ap_of_hits(true_positives(ranked, ground_truth, max_distance, max_angle_deg), top)
 
 
 def ap_h_e(detections: Grasps, ground_truth: Grasps, top: int = 10) -> tuple[float, float]:

@@ -105,3 +105,31 @@ def test_ap_through_the_service_equals_the_models_own_validation_ap(live_server)
         assert own["clouds"] == len(records) > 0
         assert np.mean([r["ap_h"] for r in records]) == own["ap_h"]
         assert np.mean([r["ap_e"] for r in records]) == own["ap_e"]
+
+
+def test_physics_ap_executes_the_top_grasps_at_the_reference_setting_only(live_server):
+    """--physics: the reference setting's records get AP_P from grasps executed in PyBullet; a grasp
+    moved away from the object fails, and the same trial gives the same verdicts (seeded)."""
+    from model.metrics import ap_of_hits
+
+    args = ap_args(TINY_DATASET, views=[1, 5], points=[2048], clouds=1, max_objects=1, physics=True)
+    p = ap.params(args)
+    assert p["physics"] == ap.PHYSICS_CHECK
+    assert "physics" not in ap.params(ap_args(TINY_DATASET))  # folders made without it keep their params
+    ctx = ap.setup({"url": live_server.url, "top_k": 10, "dataset": p["dataset"], "physics": p["physics"]})
+    records = {s["key"]: (s, ap.run_trial(ctx, s)) for s in ap.specs(args)}
+    ref = [(s, r) for s, r in records.values() if s["reference"]]
+    other = [r for s, r in records.values() if not s["reference"]]
+    assert len(ref) == 1 and other and all("ap_p" not in r for r in other)
+    spec, rec = ref[0]
+    held = np.array(rec["physics_held"])
+    assert len(held) == min(10, rec["n_grasps"]) > 0 and held.any()
+    assert rec["ap_p"] == ap_of_hits(held)
+    assert ap.run_trial(ctx, spec)["physics_held"] == rec["physics_held"]
+    # The same grasps 30 cm above the object close on air.
+    det = ctx["client"].detect(ap.trial_cloud(ap._load(ctx, spec["file"]), spec)[0], top_k=10)
+    ranked = ap.ranked_top(det.grasps)
+    ranked.position = ranked.position + np.array([0.0, 0.0, 0.3])
+    assert not ap._physics_held(ctx, spec, ranked).any()
+    summary = ap.summarize([{**s, **r} for s, r in records.values()])
+    assert summary["overall"]["ap_p"] == rec["ap_p"] and "ap_p" not in summary["views"][0]

@@ -143,7 +143,8 @@ def test_undecided_candidates_fill_the_budget_only_with_grasps_that_hold(cube):
     on = replace(QUICK, judge_undecided=True, target_good=200, physics_good=60)
     off = replace(on, judge_undecided=False)
     # Off, nothing changes: the same candidates, the same keys as before the field existed.
-    assert "judge_undecided" not in off.to_dict() and on.to_dict()["judge_undecided"] is True
+    assert "judge_undecided" not in off.to_dict() and "undecided_perturbations" not in off.to_dict()
+    assert on.to_dict()["judge_undecided"] is True and on.to_dict()["undecided_perturbations"] == 4
     cand_on, cand_off = label_object(model, pose, on), label_object(model, pose, off)
     np.testing.assert_array_equal(cand_on.grasps.position, cand_off.grasps.position)
     assert len(cand_off.undecided) == 0 and len(cand_on.undecided) > 50

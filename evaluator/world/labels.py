@@ -34,8 +34,9 @@ full execution, bench/bench_labels.py --agreement):
 - dropped (neither): a good candidate that holds at its pose but fails a perturbed one (fragile),
   and an analytic bad candidate that holds (physics says it is not bad).
 With `judge_undecided` the candidates the analytic test leaves undecided are tried too, after the
-analytic good ones and only for what they left of the `physics_good` budget, and held in the same
-way to become good labels (ones that fail are not kept).
+analytic good ones and only for what they left of the `physics_good` budget; one becomes a good
+label when it holds at its own pose and at `undecided_perturbations` perturbed ones (more than an
+analytic good one must survive; ones that fail are not kept).
 Candidates are tried in a seeded random order until `physics_good` good and `physics_bad` bad
 labels are found or the candidates run out. `object_labels` is the labeller (analytic, then
 physics when on); `cached_labels` caches it per object, pose, parameters, gripper, physics
@@ -123,16 +124,20 @@ class LabelParams:
     # physics holds grasps with contacts 25-35 degrees off the closing line that the test never
     # proposes. Off by default: the training datasets' labels were made without it.
     judge_undecided: bool = False
+    # Perturbed executions an undecided candidate must survive: more than an analytic good one,
+    # since nothing but physics vouches for it.
+    undecided_perturbations: int = 4
     seed: int = 0
 
     def to_dict(self) -> dict:
-        """The parameters as stored and hashed; a field added after labels were stored is left out
-        at its default, so those labels keep their keys (their store entries stay valid)."""
+        """The parameters as stored and hashed. The undecided candidates' fields came after labels
+        were stored and enter only when judge_undecided is on, so labels made without it keep their
+        keys (their store entries stay valid)."""
         d = asdict(self)
-        return {k: v for k, v in d.items() if not (k in _ADDED_FIELDS and v == _ADDED_FIELDS[k])}
+        return d if self.judge_undecided else {k: v for k, v in d.items() if k not in _UNDECIDED_FIELDS}
 
 
-_ADDED_FIELDS = {"judge_undecided": False}  # field: its default (LabelParams.to_dict)
+_UNDECIDED_FIELDS = ("judge_undecided", "undecided_perturbations")
 
 
 @dataclass
@@ -415,7 +420,8 @@ def verify_labels(
             # fails is not kept as bad (the bad class stays what looked good or clearly bad).
             undecided = np.arange(n_decided, len(g))
             open_order = rng.permutation(_clear_when_perturbed(model, pose, g, undecided, params, gripper))
-            held += run(open_order, k, params.physics_good - len(held), k + 1)[0]
+            u = params.undecided_perturbations
+            held += run(open_order, u, params.physics_good - len(held), u + 1)[0]
         failed += run(bad_order, 0, params.physics_bad - len(failed), 0)[0]
     keep = held[: params.physics_good] + failed[: params.physics_bad]
     good = np.arange(len(keep)) < min(len(held), params.physics_good)

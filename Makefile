@@ -48,9 +48,11 @@ TRAIN_SEED ?= 9
 TRAIN_LR ?= 2e-4
 INIT ?= model/checkpoints/default
 # The public held-out set's labels, AP only (never trained on): with a labelling budget 10 times the training
-# set's, since at 50 per object AP counts the labels' gaps as the detector's false positives (docs/dataset.md)
-HELDOUT_DATA ?= datasets/heldout_v5_dense
-HELDOUT_LABELS ?= --label-param target_good=3000 --label-param max_rounds=100 --label-param physics_good=500
+# set's, and physics judging the candidates the antipodal test leaves undecided too, since AP counts the labels'
+# gaps as the detector's false positives (docs/dataset.md)
+HELDOUT_DATA ?= datasets/heldout_v5_wide
+HELDOUT_LABELS ?= --label-param target_good=3000 --label-param max_rounds=100 --label-param physics_good=500 \
+	--label-param judge_undecided=true
 BUILD := OMP_NUM_THREADS=1 $(PY) -m evaluator.world.build_dataset --out $(DATA) --split all --workers 2 --seed 0
 dataset: setup
 	$(BUILD) --objects $(OBJECTS) --scenes $(SCENES)

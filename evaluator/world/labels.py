@@ -121,7 +121,7 @@ class LabelParams:
     # Physics also judges the candidates the antipodal test leaves undecided (neither good nor
     # bad), after the analytic good ones and only while fewer than physics_good of those held: on
     # meshes where few analytic good candidates clear their perturbed poses (the held-out lego)
-    # physics holds grasps with contacts 25-35 degrees off the closing line that the test never
+    # physics holds grasps with contacts 27-53 degrees off the closing line that the test never
     # proposes. Off by default: the training datasets' labels were made without it.
     judge_undecided: bool = False
     # Perturbed executions an undecided candidate must survive: more than an analytic good one,

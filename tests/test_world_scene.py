@@ -172,13 +172,25 @@ def test_concave_mesh_is_decomposed_so_its_hole_stays_open(tmp_path, monkeypatch
 def test_a_mesh_whose_faces_all_lie_inside_its_pieces_has_no_surface_to_sample():
     import trimesh
 
-    # The held-out toy cylinder did this: its convex pieces swallow every face of its mesh.
+    # Pieces 10 mm larger than the mesh on every side swallow it: nothing to sample.
     inner = trimesh.creation.box([0.02, 0.02, 0.02])
     outer = trimesh.creation.box([0.04, 0.04, 0.04]).vertices
     spec = objects.ObjectSpec("swallowed", "swallowed.obj", 1.0)
     model = objects.ObjectModel(spec, inner, [outer], "unused.obj", "unused.obj")
     with pytest.raises(objects.BrokenMeshError, match="swallowed: no outer surface"):
         model.sample_surface(100, seed=0)
+
+
+def test_a_decomposition_slightly_larger_than_its_mesh_leaves_the_mesh_as_the_surface():
+    import trimesh
+
+    # The held-out toy cylinder's single piece is 0.2-0.6 mm larger than its mesh all round.
+    inner = trimesh.creation.box([0.04, 0.04, 0.04])
+    outer = trimesh.creation.box([0.041, 0.041, 0.041]).vertices
+    model = objects.ObjectModel(objects.ObjectSpec("snug", "snug.obj", 1.0), inner, [outer], "unused.obj", "unused.obj")
+    pts, nrm = model.sample_surface(200, seed=0)
+    assert len(pts) == 200 and np.allclose(np.abs(pts).max(1), 0.02)  # on the mesh's faces
+    np.testing.assert_array_equal(pts, model.sample_surface(200, seed=0)[0])  # seeded
 
 
 def test_a_broken_urdf_in_a_folder_fails_only_its_own_object(tmp_path):

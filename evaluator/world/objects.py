@@ -220,6 +220,9 @@ def content_key(spec: ObjectSpec) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+PIECE_INFLATION = 0.001  # m: how much larger than its mesh a decomposition may be (ObjectModel.sample_surface)
+
+
 @dataclass
 class ObjectModel:
     spec: ObjectSpec
@@ -249,17 +252,26 @@ class ObjectModel:
     def sample_surface(self, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """n points on the outer surface with outward unit normals, seeded (object frame)."""
         rng = np.random.default_rng(seed)
+        pts, nrm = self._sample_outside(n, rng, tol=1e-4)
+        if len(pts) == 0:
+            # Every face lies a little inside the pieces: a decomposition a fraction of a millimetre
+            # larger than the whole mesh (the held-out toy cylinder's, by 0.2-0.6 mm), not faces
+            # hidden inside the object; so only then are points that shallow inside taken as surface.
+            pts, nrm = self._sample_outside(n, rng, tol=PIECE_INFLATION)
+        if len(pts) == 0:  # e.g. a mesh whose faces all lie deep inside its own convex pieces
+            raise BrokenMeshError(f"{self.name}: no outer surface (every sampled point lies inside a convex piece)")
+        return pts[:n], nrm[:n]
+
+    def _sample_outside(self, n: int, rng: np.random.Generator, tol: float) -> tuple[np.ndarray, np.ndarray]:
         pts, nrm = np.zeros((0, 3)), np.zeros((0, 3))
         for _ in range(8):  # hidden faces are rejected, so draw until there are enough
             sp, fi = trimesh.sample.sample_surface(self.mesh, 2 * n, seed=int(rng.integers(2**31)))
-            keep = ~self.inside(sp)
+            keep = ~self.inside(sp, tol)
             pts = np.concatenate([pts, sp[keep]])
             nrm = np.concatenate([nrm, self.mesh.face_normals[fi[keep]]])
             if len(pts) >= n:
                 break
-        if len(pts) == 0:  # e.g. a mesh whose faces all lie inside its own convex pieces
-            raise BrokenMeshError(f"{self.name}: no outer surface (every sampled point lies inside a convex piece)")
-        return pts[:n], nrm[:n]
+        return pts, nrm
 
 
 def _hull_equations(vertices: np.ndarray) -> np.ndarray:

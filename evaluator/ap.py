@@ -15,7 +15,7 @@ otherwise the world's builder labels and renders the chosen objects (the validat
 every object of --objects DIR, at most --max-objects) into OUT/dataset, resumably.
 With --physics the reference setting's clouds also get AP_P, AP with no labels: each of the top-10
 grasps is executed in PyBullet on the object alone at its dataset pose (the evaluator's own
-execution) at its pose and at PHYSICS_CHECK's perturbed ones, and is true when it holds at all of
+execution) at its pose and at physics_check()'s perturbed ones, and is true when it holds at all of
 them, as a good label must (evaluator.world.labels). AP_H and AP_E count a grasp no label lies near
 as false, so they measure the labels' coverage as well as the detector; AP_P does not.
 Objects are taken in the manifest's order, as model.evaluate takes them. An object the dataset
@@ -41,9 +41,15 @@ from model.seeding import object_seed
 from .client import GraspClient
 
 TASK = "ap"
-# --physics: a grasp is true when it holds at its own pose and at `perturbations` poses moved by
-# `offset_m` and turned by `tilt_deg` (the labeller's defaults for a good label, LabelParams).
-PHYSICS_CHECK = {"perturbations": 2, "offset_m": 0.005, "tilt_deg": 5.0}
+
+
+def physics_check() -> dict:
+    """--physics: a grasp is true when it holds at its own pose and at `perturbations` poses moved by
+    `offset_m` and turned by `tilt_deg`: what the labeller asks of a good label (LabelParams' defaults)."""
+    from .world.labels import LabelParams
+
+    label = LabelParams()
+    return {"perturbations": label.perturbations, "offset_m": label.perturb_offset, "tilt_deg": label.perturb_tilt_deg}
 
 
 def settings(views: list[int], points: list[int], ref_views: int, ref_points: int) -> list[tuple[int, int]]:
@@ -102,7 +108,7 @@ def params(args) -> dict:
         "clouds": args.clouds,
         "top_k": args.top_k,
         # only when asked, so folders made without it keep their parameters (and resume)
-        **({"physics": PHYSICS_CHECK} if getattr(args, "physics", False) else {}),
+        **({"physics": physics_check()} if getattr(args, "physics", False) else {}),
     }
 
 
@@ -151,7 +157,7 @@ def setup(config: dict) -> dict:
 
 
 def _physics_held(ctx: dict, spec: dict, ranked) -> np.ndarray:
-    """(K,) bool per ranked grasp: it held at its own pose and at every perturbed one (PHYSICS_CHECK)."""
+    """(K,) bool per ranked grasp: it held at its own pose and at every perturbed one (physics_check())."""
     from .object_sets import ModelCache
     from .world import sources
     from .world.verify import GraspWorld, verify_grasps

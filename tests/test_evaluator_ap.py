@@ -114,7 +114,7 @@ def test_physics_ap_executes_the_top_grasps_at_the_reference_setting_only(live_s
 
     args = ap_args(TINY_DATASET, views=[1, 5], points=[2048], clouds=1, max_objects=1, physics=True)
     p = ap.params(args)
-    assert p["physics"] == ap.PHYSICS_CHECK
+    assert p["physics"] == {"perturbations": 2, "offset_m": 0.005, "tilt_deg": 5.0}  # a good label's test
     assert "physics" not in ap.params(ap_args(TINY_DATASET))  # folders made without it keep their params
     ctx = ap.setup({"url": live_server.url, "top_k": 10, "dataset": p["dataset"], "physics": p["physics"]})
     records = {s["key"]: (s, ap.run_trial(ctx, s)) for s in ap.specs(args)}

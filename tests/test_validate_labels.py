@@ -36,3 +36,22 @@ def test_labels_of_a_folder_are_executed_and_a_change_is_judged_by_its_additions
     added = run(tmp_path, "--new-against", str(other))
     assert added["good"]["trials"] == 2 and added["bad"]["trials"] == 0
     assert added["good"]["successes"] == full["good"]["successes"]  # the same labels, the same seeds
+
+
+def test_a_folder_of_any_objects_source_names_its_meshes(tmp_path):
+    """A household folder's objects resolve to their generated meshes (it used to be refused)."""
+    from types import SimpleNamespace
+
+    from evaluator.world import sources
+
+    specs = sources.select("household:5")[0]
+    names = sorted(specs)[:2]
+    manifest = {
+        "params": {"objects": "household:5", "scale": None},
+        "objects": [{"name": n, "file": f"objects/{n}.npz"} for n in names],
+    }
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    jobs = validate_labels._jobs(SimpleNamespace(dataset=str(tmp_path), limit=10))
+    assert [(name, spec, file) for _, name, spec, file in jobs] == [
+        (n, specs[n], str(tmp_path / "objects" / f"{n}.npz")) for n in names
+    ]

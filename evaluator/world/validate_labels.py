@@ -3,7 +3,7 @@
     python -m evaluator.world.validate_labels --split val --limit 10 --per-class 20 --workers 2
     python -m evaluator.world.validate_labels --split val --limit 10 --label-param physics=false   # analytic only
     python -m evaluator.world.validate_labels --dataset tests/data/tiny_dataset --per-class 20
-    python -m evaluator.world.validate_labels --dataset datasets/val40_open --new-against datasets/val40_dense
+    python -m evaluator.world.validate_labels --dataset datasets/val40_wide4 --new-against datasets/val40_dense
 
 Each object rests alone on the table in the pose its labels were made for (verify.GraspWorld);
 each sampled label is executed once by the evaluator's own execution (SimGripper, the default

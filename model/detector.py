@@ -16,7 +16,8 @@ then select, as VGN does):
    those whose open fingers hold a posted point inside one; when no candidate
    passes the collision check, the candidates moved back along their approach by 1, 2, then 3 cm
    are tried (`_backed_off`, Detection.backed_off); with camera_position, those whose fingers sweep
-   through space just behind a surface the camera saw, where a hidden neighbour may be (model.occlusion);
+   through space just behind a surface the camera saw, where a hidden neighbour may be (model.occlusion), and
+   with complete_hidden also those whose hand holds the guessed unseen side of what it grasps (model.completion);
    the first top_k survivors,
    with their widths. Everything but the network's output is undone on the grasps, which come
    back in the frame of the input points.
@@ -34,6 +35,7 @@ import torch
 
 from .c2f import decode_volume
 from .checkpoint import WEIGHTS, load_checkpoint
+from .completion import HiddenSides
 from .contact_normals import PadCheck
 from .data import resample_indices
 from .geometry import SAME_GRASP_ANGLE_DEG, SAME_GRASP_DISTANCE, Grasps
@@ -268,6 +270,7 @@ class Detector:
         camera_position=None,
         occlusion_depth: float = OCCLUSION_DEPTH,
         antipodal_check: bool = False,
+        complete_hidden: bool = False,
     ) -> None:
         """Raise DetectorInputError for the first bad argument, exactly as detect_batch would, without
         running the network (a server checks a request before it queues for a worker)."""
@@ -286,6 +289,10 @@ class Detector:
                     f"got {camera_position!r}",
                     "camera_position",
                 )
+        if complete_hidden and camera_position is None:
+            raise DetectorInputError(
+                "complete_hidden guesses what the camera did not see, so it needs camera_position", "complete_hidden"
+            )
         if not (np.isfinite(occlusion_depth) and SURFACE_THICKNESS < occlusion_depth <= MAX_OCCLUSION_DEPTH):
             raise DetectorInputError(
                 f"occlusion_depth must lie in ({SURFACE_THICKNESS}, {MAX_OCCLUSION_DEPTH}] m, got {occlusion_depth!r}",
@@ -339,6 +346,7 @@ class Detector:
         camera_position=None,
         occlusion_depth: float = OCCLUSION_DEPTH,
         antipodal_check: bool = False,
+        complete_hidden: bool = False,
     ) -> list[Detection]:
         """Grasps for each cloud, best first, in its own frame; one call for all clouds (as fast per cloud
         as single calls: the network takes NETWORK_CHUNK of them per pass).
@@ -360,6 +368,10 @@ class Detector:
             squeeze would push the object out. Sides the view did not see are not judged. It looks at the
             objects only: the points in the workspace and in no keep_out box (a table or wall point beside
             an object's edge would tilt that edge's normals, and is not where a finger lands).
+        complete_hidden: with camera_position, drop grasps whose open hand holds a point
+            of the guessed unseen side of what lies between and around its fingers: those points mirrored about the
+            plane behind them that best agrees with what the camera saw (model.completion), so that a finger does
+            not end inside an object's unseen far half.
         max_collision_tests: a bound on the point-in-gripper tests per cloud (points × grasps
             checked, by either test); a cloud whose top_k grasps alone would exceed it is refused,
             and the search for free grasps stops when it is spent.
@@ -382,6 +394,7 @@ class Detector:
             camera_position=camera_position,
             occlusion_depth=occlusion_depth,
             antipodal_check=antipodal_check,
+            complete_hidden=complete_hidden,
         )
         top_k = int(top_k)
         rot = rotation_to_z(up)
@@ -396,7 +409,7 @@ class Detector:
                 inside = in_boxes(pts, keep_out)
                 fixtures[i] = pts[inside] if inside.any() else None
         objects = cropped  # what the fingers may land on: the antipodal test's points
-        if keep_out and antipodal_check:
+        if keep_out and (antipodal_check or complete_hidden):  # the table and walls are no object to mirror
             objects = [pts[~in_boxes(pts, keep_out)] for pts in cropped]
         runnable = [i for i, pts in enumerate(cropped) if len(pts) >= self.min_points]
         n_in = self.model.config.num_points
@@ -427,11 +440,13 @@ class Detector:
                 cloud = checked[i] if collision_check else None
                 selection = (cand, prepared[i], to_input, cloud, fixtures[i], top_k, max_opening, collision_budget)
                 selection += (nms_distance, nms_angle_deg)
-                unseen = None  # the whole posted cloud occludes, the points outside the workspace too
+                unseen = hidden = None  # the whole posted cloud occludes, the points outside the workspace too
                 if camera_position is not None:
                     unseen = (OcclusionMap(checked[i], camera_position), occlusion_depth)
+                    if complete_hidden:
+                        hidden = HiddenSides(objects[i], camera_position, unseen[0], up)
                 pads = PadCheck(objects[i]) if antipodal_check else None
-                tests = {"margin": collision_margin, "unseen": unseen, "pads": pads}
+                tests = {"margin": collision_margin, "unseen": unseen, "pads": pads, "hidden": hidden}
                 grasps[i], seconds = self._select(*selection, **tests)
                 collision_s += seconds
                 if collision_check and len(grasps[i]) == 0:
@@ -480,7 +495,7 @@ class Detector:
                 share,
                 *nms,
                 min_held=MIN_HELD_POINTS,
-                **tests,  # margin, unseen, pads: as _select takes them
+                **tests,  # margin, unseen, pads, hidden: as _select takes them
             )
             seconds += t
             if len(kept):
@@ -503,6 +518,7 @@ class Detector:
         min_held: int = 0,
         unseen: tuple[OcclusionMap, float] | None = None,
         pads: PadCheck | None = None,
+        hidden: HiddenSides | None = None,
     ) -> tuple[Grasps, float]:
         """The first top_k candidates, best first, that pass the filters and survive NMS, in the
         input frame with their widths; and the seconds spent on collision tests.
@@ -512,7 +528,8 @@ class Detector:
         nothing); NMS; then the tests on the survivors: collision (`cloud` is the whole posted
         cloud, or None for no test), closing region (`fixtures`: the points in the
         keep-out boxes, or None for no test), unseen space (`unseen`: the occlusion map and depth,
-        or None for no test) and the antipodal test (`pads`, or None). Greedy NMS fed in score order
+        or None for no test), the antipodal test (`pads`, or None) and the guessed unseen side (`hidden`,
+        or None). Greedy NMS fed in score order
         keeps exactly what full NMS keeps, so the candidates go through the filters a block at a
         time, and the search stops as soon as top_k pass: no over-fetch factor, no fewer than top_k
         when that many pass among the MAX_SEARCH best, and no work on the candidates after the last
@@ -527,7 +544,7 @@ class Detector:
             log.warning("dropped %d non-finite grasp candidates from the network", int((~finite).sum()))
             cand = cand[np.flatnonzero(finite)]
         tests = [c for c in (cloud, fixtures) if c is not None]
-        per_grasp = [t for t in (unseen, pads) if t is not None]  # tests whose cost is per grasp, not per point
+        per_grasp = [t for t in (unseen, pads, hidden) if t is not None]  # tests whose cost is per grasp, not per point
         if max_opening is None and not tests and not per_grasp and not min_held:
             kept = cand[nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)]
             kept.width = required_opening(net_points, kept, self.gripper, WIDTH_MARGIN)
@@ -577,6 +594,9 @@ class Detector:
                 hits |= unseen[0].swept_unseen(in_input[todo], unseen[1], self.gripper, opening)
             if pads is not None:
                 hits |= pads.misaligned(in_input[todo], self.gripper, opening)
+            if hidden is not None:  # tested last, on what the others left: it is the slowest. No margin: the guess
+                left = np.flatnonzero(~hits)  # lies a little inside the far side it stands for (model.completion)
+                hits[left] = hidden.collides(in_input[todo[left]], self.gripper, opening)
             collision_s += time.perf_counter() - t0
             tests_left -= len(todo)
             tested += len(todo)

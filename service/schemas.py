@@ -118,6 +118,15 @@ class DetectOptions(BaseModel):
         "are judged: those in the workspace box and in no keep_out box (a table seen beside a thin object would "
         "tilt its edge's normals). Default: no such test.",
     )
+    complete_hidden: bool = Field(
+        False,
+        description="With camera_position: drop grasps whose open hand holds a point of the guessed unseen side of "
+        "what it would grasp. For each grasp tested, the points between and around its fingers are mirrored about "
+        "the plane behind them that best agrees with what the camera saw (no mirrored point where it saw free "
+        "space, or under the objects); the mirrored points it could not have seen stand in for the far side, so "
+        "that a finger does not end inside an object's unseen half. Refused without camera_position. Default: "
+        "no such test.",
+    )
     max_opening: float | None = Field(
         None,
         gt=0,

@@ -242,3 +242,24 @@ def run_evaluator(*args: str, env: dict | None = None, timeout: float = 300) -> 
         timeout=timeout,
         check=False,
     )
+
+
+def standing_cylinder_scene(camera, seed: int = 0, radius: float = 0.04, height: float = 0.1):
+    """(scene, the cylinder's seen points, its unseen side's points): a standing cylinder on a 30 × 30 cm
+    table, as `camera` (3,) sees it: the surfaces facing it, and the table where the cylinder does not hide
+    it (the rays tested at 50 points). float32 (the unseen side float64, for distances)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    t, z = rng.uniform(0, 2 * np.pi, 6000), rng.uniform(0, height, 6000)
+    side = np.column_stack([radius * np.cos(t), radius * np.sin(t), z])
+    facing = ((camera - side) * np.column_stack([np.cos(t), np.sin(t), np.zeros_like(t)])).sum(1) > 0
+    r = radius * np.sqrt(rng.uniform(0, 1, 2000))
+    a = rng.uniform(0, 2 * np.pi, 2000)
+    top = np.column_stack([r * np.cos(a), r * np.sin(a), np.full(2000, height)])
+    table = np.column_stack([rng.uniform(-0.15, 0.15, (6000, 2)), np.zeros(6000)])
+    s = np.linspace(0, 1, 50)[None, :, None]
+    rays = camera + s * (table[:, None, :] - camera)  # camera to each table point
+    hidden = ((np.linalg.norm(rays[..., :2], axis=2) < radius) & (rays[..., 2] < height)).any(1)
+    seen = np.concatenate([side[facing], top])
+    return np.concatenate([seen, table[~hidden]]).astype(np.float32), seen.astype(np.float32), side[~facing]

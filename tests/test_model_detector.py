@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 import torch
-from conftest import lying_cylinder_scene, thin_rod_scene
+from conftest import lying_cylinder_scene, standing_cylinder_scene, thin_rod_scene
 
 from model.checkpoint import WEIGHTS, load_checkpoint, save_checkpoint
+from model.completion import HiddenSides
 from model.contact_normals import PadCheck
 from model.detector import (
     CheckpointError,
@@ -192,6 +193,20 @@ def test_camera_position_drops_exactly_the_grasps_whose_fingers_sweep_just_behin
     with pytest.raises(DetectorInputError, match="occlusion_depth must lie in") as bad:
         detector.detect(scene, camera_position=camera, occlusion_depth=0.0)
     assert bad.value.field == "occlusion_depth"
+
+
+def test_complete_hidden_drops_exactly_the_grasps_whose_hand_holds_the_guessed_far_side(detector):
+    camera = np.array([0.5, 0.1, 0.45])
+    scene, seen, _ = standing_cylinder_scene(camera)
+    crop = {"workspace": ([-0.15, -0.15, 0.002], [0.15, 0.15, 0.3]), "collision_check": True}
+    ranked = detector.detect(scene, top_k=400, camera_position=camera, **crop).grasps
+    inside = HiddenSides(seen, camera, OcclusionMap(scene, camera)).collides(ranked)
+    top_k = int(np.flatnonzero(inside)[0]) + 5  # far enough down the ranking that some are dropped
+    checked = detector.detect(scene, top_k=top_k, camera_position=camera, complete_hidden=True, **crop)
+    np.testing.assert_allclose(checked.grasps.position, ranked[np.flatnonzero(~inside)[:top_k]].position, atol=1e-9)
+    with pytest.raises(DetectorInputError, match="complete_hidden .* needs camera_position") as bad:
+        detector.detect(scene, complete_hidden=True)
+    assert bad.value.field == "complete_hidden"
 
 
 def test_antipodal_check_drops_exactly_the_grasps_whose_fingers_land_on_a_seen_slope(detector):

@@ -210,6 +210,26 @@ def test_camera_position_drops_exactly_the_grasps_whose_fingers_sweep_just_behin
         assert r.status_code == 422 and name in r.text, r.text
 
 
+def test_complete_hidden_is_taken_in_both_forms_and_refused_without_a_camera(http):
+    camera = list(SEEN_FROM)
+    scene = seen_faces(CLOUD)
+    guessed = detect(http, scene, top_k=10, camera_position=camera, complete_hidden=True, collision_check=True)
+    binary = detect_binary(
+        http,
+        scene,
+        [
+            ("top_k", 10),
+            ("complete_hidden", "true"),
+            ("collision_check", "true"),
+            *(("camera_position", v) for v in camera),
+        ],
+    )
+    assert binary["grasps"] == guessed["grasps"] and len(guessed["grasps"]) > 0
+    r = http.post("/detect", json={"points": scene.tolist(), "complete_hidden": True})
+    assert r.status_code == 422 and "complete_hidden" in r.text and "camera_position" in r.text, r.text
+    assert http.get("/v2/health/ready").json() == {"ready": True}  # still serving
+
+
 def test_antipodal_check_drops_exactly_the_grasps_whose_fingers_land_on_a_seen_slope(http):
     scene = lying_cylinder_scene()
     candidates = as_grasps(detect(http, scene, top_k=100))

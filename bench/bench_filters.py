@@ -1,5 +1,5 @@
-"""The grasp filters' cost: what keep-out boxes, the occlusion and antipodal tests and the backed-off fallback add
-to one /detect.
+"""The grasp filters' cost: what keep-out boxes, the occlusion and antipodal tests, the guessed unseen sides and
+the backed-off fallback add to one /detect.
 
     python bench/bench_filters.py [--reps 20]
 
@@ -8,8 +8,8 @@ Detector.detect with the shipped checkpoint (1 torch thread), timed interleaved 
   it (600 points); top_k 50, collision check with a 2 mm margin and a crop above the table, as the
   evaluator's clutter attempts ask, without and with a keep-out box around the wall;
 - seen faces: the box scene as a camera up and to the side sees it (4096 points, its far faces left out),
-  without and with that camera's position (the occlusion test), with the antipodal test, and with both
-  (what the evaluator asks since its protocol 6);
+  without and with that camera's position (the occlusion test), with the antipodal test, with both
+  (what the evaluator asks since its protocol 6), and with both and the guessed unseen sides (complete_hidden);
 - flat: a 5 mm plate on the table, whose candidates all dip into the table, so the detector backs
   them off (Detector._backed_off), against the same request on the 10 cm box, which finds free
   grasps at once.
@@ -77,6 +77,11 @@ def main() -> int:
             seen_faces(box_scene(4096)),
             checked | {"workspace": BOX, "camera_position": SEEN_FROM, "antipodal_check": True},
         ),
+        "seen faces, + both + complete_hidden": (
+            seen_faces(box_scene(4096)),
+            checked
+            | {"workspace": BOX, "camera_position": SEEN_FROM, "antipodal_check": True, "complete_hidden": True},
+        ),
         "box on the table (free at once)": (box_scene(2048, seed=1), checked | {"workspace": BOX}),
         "flat plate (backed off)": (plate_scene(), checked | {"workspace": BOX}),
     }
@@ -101,7 +106,8 @@ def main() -> int:
     print(f"occlusion test (camera_position) / without: {med[names[3]] / med[names[2]]:.2f}x")
     print(f"antipodal test (antipodal_check) / without: {med[names[4]] / med[names[2]]:.2f}x")
     print(f"both tests (the evaluator's protocol 6) / without: {med[names[5]] / med[names[2]]:.2f}x")
-    print(f"backed off (flat plate) / free at once (box): {med[names[7]] / med[names[6]]:.2f}x")
+    print(f"+ complete_hidden / protocol 6: {med[names[6]] / med[names[5]]:.2f}x")
+    print(f"backed off (flat plate) / free at once (box): {med[names[8]] / med[names[7]]:.2f}x")
     return 0
 
 

@@ -142,6 +142,12 @@ def _protocol(p):
         "neighbour may be; protocol 6); --no-camera-position asks as protocol 5 did",
     )
     p.add_argument(
+        "--complete-hidden",
+        action="store_true",
+        help="with --camera-position, ask the service to guess each object's unseen far side by symmetry and keep "
+        "the fingers out of it too (its complete_hidden); off by default: it is measured, not yet chosen",
+    )
+    p.add_argument(
         "--antipodal-check",
         action=argparse.BooleanOptionalAction,
         default=True,

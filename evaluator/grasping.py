@@ -77,6 +77,7 @@ def worker_context(config: dict) -> dict:
         "clearance": float(config.get("clearance", CLEARANCE)),
         "camera_position": bool(config.get("camera_position", False)),
         "antipodal_check": bool(config.get("antipodal_check", False)),
+        "complete_hidden": bool(config.get("complete_hidden", False)),
         "min_points": int(info.get("min_points", 1)),
         "images": Path(config["out"]) / "images",
     }
@@ -195,6 +196,8 @@ def protocol_params(args) -> dict:
         params["antipodal_check"] = True
     if camera:  # only when on, so folders made without it still resume
         params["camera_position"] = True
+    if getattr(args, "complete_hidden", False):  # likewise
+        params["complete_hidden"] = True
     return params
 
 
@@ -252,9 +255,10 @@ def attempt(ctx: dict, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int,
     cloud = np.concatenate([objects, table])
     camera_position = {"camera_position": camera_pose[:3, 3].tolist()} if ctx["camera_position"] else {}
     antipodal = {"antipodal_check": True} if ctx["antipodal_check"] else {}
+    completion = {"complete_hidden": True} if ctx["complete_hidden"] and camera_position else {}
 
     def ask(clearance: float):
-        options = detect_options(sc, ctx["clear_environment"], clearance) | camera_position | antipodal
+        options = detect_options(sc, ctx["clear_environment"], clearance) | camera_position | antipodal | completion
         det = client.detect(cloud, top_k=top_k, **options)
         out.timings["detect_s"].append(det.latency_s)
         return det

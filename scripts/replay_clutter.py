@@ -127,6 +127,7 @@ def measured(execute, notes: list, lifts: list):
                 position=position,
                 rotation=rotation,
                 notes=json.dumps(notes[-1]),
+                request=json.dumps(hand.request),  # the /detect options (camera_position among them)
             )
         return out
 
@@ -139,7 +140,10 @@ def main() -> int:
     ap.add_argument("--out", type=Path, required=True, help="a results folder with a clutter run")
     ap.add_argument("--scenes", type=int, default=None, help="replay only the first N scenes")
     ap.add_argument(
-        "--save", type=Path, default=None, help="also save each attempt's cloud, grasp and notes here (one .npz each)"
+        "--save",
+        type=Path,
+        default=None,
+        help="also save each attempt's cloud, grasp, notes and /detect options here (one .npz each)",
     )
     args = ap.parse_args()
     run = json.loads((args.out / "run.json").read_text())["clutter"]
@@ -154,14 +158,14 @@ def main() -> int:
         raise SystemExit(f"the service runs {info.get('checkpoint_hash')}, the folder {run['checkpoint_hash']}")
     notes: list = []
     lifts: list = []
-    SimGripper.target = SimGripper.cloud = None
+    SimGripper.target = SimGripper.cloud = SimGripper.request = None
     SimGripper.save = args.save
     if args.save is not None:
         args.save.mkdir(parents=True, exist_ok=True)
     detect = ctx["client"].detect
 
-    def detect_noted(cloud, **kw):  # the cloud each grasp was chosen on, for `points_cos`
-        SimGripper.cloud = np.asarray(cloud)
+    def detect_noted(cloud, **kw):  # the cloud each grasp was chosen on, for `points_cos`, and how it was asked
+        SimGripper.cloud, SimGripper.request = np.asarray(cloud), kw
         return detect(cloud, **kw)
 
     ctx["client"].detect = detect_noted

@@ -143,11 +143,9 @@ def _protocol(p):
     )
     p.add_argument(
         "--complete-hidden",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="with --camera-position, ask the service to also drop grasps whose hand holds the guessed unseen side "
-        "of what it grasps, the seen points around the fingers mirrored behind them (its complete_hidden; protocol "
-        "7); --no-complete-hidden asks as protocol 6 did",
+        action="store_true",
+        help="with --camera-position, ask the service to guess each object's unseen far side by symmetry and keep "
+        "the fingers out of it too (its complete_hidden); off by default: it is measured, not yet chosen",
     )
     p.add_argument(
         "--antipodal-check",

@@ -52,10 +52,8 @@ CLEARANCE = 0.006
 # judges the objects' points only (the workspace crop less the keep-out boxes), not the table beside them. The
 # service changed, not the request: the number tells a protocol-4 folder from one made since. 6: the camera's
 # position goes with each cloud, so the service also drops grasps whose fingers sweep the space just behind a
-# seen surface (--camera-position, on by default; --no-camera-position asks as protocol 5 did). 7: the service also
-# drops grasps whose hand holds the guessed unseen side of what it grasps (--complete-hidden, on by default, needs the
-# camera's position; --no-complete-hidden asks as protocol 6 did).
-PROTOCOL = 7
+# seen surface (--camera-position, on by default; --no-camera-position asks as protocol 5 did).
+PROTOCOL = 6
 # m: --clear-environment's keep-out boxes are a tray's walls grown by this, so every point seen on a wall
 # (depth quantisation puts some 0.7 mm off its face) lies in one
 FIXTURE_MARGIN = 0.0015
@@ -182,16 +180,15 @@ class Attempt:
 def protocol_params(args) -> dict:
     """The run parameters of how an attempt asks for and filters grasps, so a folder never mixes two ways:
     PROTOCOL (folders without it were run before protocol 2), --clear-environment, --clearance,
-    --antipodal-check, --camera-position and --complete-hidden. Each flag left off asks, and records, exactly
-    what the earlier protocol's folders hold, so they still resume: --no-complete-hidden protocol 6,
-    --no-camera-position protocol 5 (the guess needs the camera), and also --no-antipodal-check protocol 3.
-    Protocol 4's folders do not: the service's test they were run with is gone."""
+    --antipodal-check and --camera-position. Each flag left off asks, and records, exactly what the
+    earlier protocol's folders hold, so they still resume: --no-camera-position protocol 5, and also
+    --no-antipodal-check protocol 3. Protocol 4's folders do not: the service's test they were run
+    with is gone."""
     clearance = CLEARANCE if getattr(args, "clearance", None) is None else float(args.clearance)
     antipodal = bool(getattr(args, "antipodal_check", True))
     camera = bool(getattr(args, "camera_position", True))
-    hidden = camera and bool(getattr(args, "complete_hidden", True))  # the guess needs the camera's position
     params = {
-        "protocol": ((PROTOCOL if hidden else 6) if camera else 5) if antipodal else 3,
+        "protocol": (PROTOCOL if camera else 5) if antipodal else 3,
         "clear_environment": bool(args.clear_environment),
         "clearance": clearance,
     }
@@ -199,7 +196,7 @@ def protocol_params(args) -> dict:
         params["antipodal_check"] = True
     if camera:  # only when on, so folders made without it still resume
         params["camera_position"] = True
-    if hidden:  # likewise
+    if getattr(args, "complete_hidden", False):  # likewise
         params["complete_hidden"] = True
     return params
 

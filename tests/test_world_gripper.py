@@ -205,20 +205,13 @@ def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_ke
         "clearance": CLEARANCE,
         "antipodal_check": True,
         "camera_position": True,
-        "complete_hidden": True,
     }
     assert protocol_params(argparse.Namespace(clear_environment=True, clearance=0.01))["clearance"] == 0.01
-    # --no-complete-hidden asks as protocol 6 did, --no-camera-position as protocol 5 did (the guess needs the
-    # camera), and --no-antipodal-check too as protocol 3 did: each records exactly what that protocol's folders
-    # hold, so they still resume.
-    no_guess = argparse.Namespace(clear_environment=True, clearance=None, antipodal_check=True, complete_hidden=False)
-    assert protocol_params(no_guess) == {
-        "protocol": 6,
-        "clear_environment": True,
-        "clearance": CLEARANCE,
-        "antipodal_check": True,
-        "camera_position": True,
-    }
+    # --complete-hidden is recorded only when asked, so every folder made without it still resumes.
+    hidden = argparse.Namespace(clear_environment=True, clearance=None, complete_hidden=True)
+    assert protocol_params(hidden)["complete_hidden"] is True
+    # --no-camera-position asks as protocol 5 did, and --no-antipodal-check too as protocol 3 did: each records
+    # exactly what that protocol's folders hold, so they still resume.
     no_camera = argparse.Namespace(clear_environment=True, clearance=None, antipodal_check=True, camera_position=False)
     assert protocol_params(no_camera) == {
         "protocol": 5,

@@ -145,7 +145,8 @@ def _protocol(p):
         "--complete-hidden",
         action="store_true",
         help="with --camera-position, ask the service to guess each object's unseen far side by symmetry and keep "
-        "the fingers out of it too (its complete_hidden); off by default: it is measured, not yet chosen",
+        "the hand out of it too (its complete_hidden); off by default: it gained nothing measurable on the "
+        "choice rule's scenes or the held-out set, at 20 times the other filters' cost (docs/results-history.md)",
     )
     p.add_argument(
         "--antipodal-check",

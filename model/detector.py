@@ -58,6 +58,9 @@ NETWORK_CHUNK = 1
 # With collision_check, when no candidate is free: moved back along their approach by these (m), one after the
 # other, keeping those that still hold this many of the network's points between the fingers (_backed_off).
 BACKOFF_STEPS = (0.01, 0.02, 0.03)
+# With complete_hidden, at most this many grasps per cloud are judged by its test (about 11 ms each,
+# bench/bench_filters.py); the search ends there, so a request whose candidates it keeps refusing stays bounded.
+MAX_HIDDEN_TESTS = 512
 MAX_COLLISION_MARGIN = 0.05  # m: a clearance beyond this would leave no grasp on most objects
 MAX_KEEP_OUT_BOXES = 64  # a bin's walls and a table need 5; each box costs a pass over the points
 MIN_HELD_POINTS = 10
@@ -371,7 +374,8 @@ class Detector:
         complete_hidden: with camera_position, drop grasps whose open hand holds a point
             of the guessed unseen side of what lies between and around its fingers: those points mirrored about the
             plane behind them that best agrees with what the camera saw (model.completion), so that a finger does
-            not end inside an object's unseen far half.
+            not end inside an object's unseen far half. At most MAX_HIDDEN_TESTS grasps per cloud are judged by
+            it; the search ends there.
         max_collision_tests: a bound on the point-in-gripper tests per cloud (points × grasps
             checked, by either test); a cloud whose top_k grasps alone would exceed it is refused,
             and the search for free grasps stops when it is spent.
@@ -559,6 +563,7 @@ class Detector:
         kept: list[int] = []
         pending = np.zeros(0, dtype=np.int64)  # NMS survivors not yet collision-tested, best first
         collision_s, start, in_input, tested = 0.0, 0, None, 0
+        hidden_left = MAX_HIDDEN_TESTS  # grasps the guessed-unseen-side test may still judge (its cost bound)
         while len(kept) < top_k and start < len(ranked):
             block = np.arange(start, min(start + SEARCH_BLOCK, len(ranked)))
             start = block[-1] + 1
@@ -596,12 +601,15 @@ class Detector:
                 hits |= pads.misaligned(in_input[todo], self.gripper, opening)
             if hidden is not None:  # tested last, on what the others left: it is the slowest. No margin: the guess
                 left = np.flatnonzero(~hits)  # lies a little inside the far side it stands for (model.completion)
+                hits[left[hidden_left:]] = True  # beyond its budget a grasp is not judged, so not kept
+                left = left[:hidden_left]
                 hits[left] = hidden.collides(in_input[todo[left]], self.gripper, opening)
+                hidden_left -= len(left)
             collision_s += time.perf_counter() - t0
             tests_left -= len(todo)
             tested += len(todo)
             kept.extend(todo[~hits].tolist())
-            if tests_left == 0:
+            if tests_left == 0 or hidden_left == 0:
                 break
         kept = np.asarray(kept[:top_k], dtype=np.int64)
         out = ranked[kept]

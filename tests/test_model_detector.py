@@ -195,7 +195,7 @@ def test_camera_position_drops_exactly_the_grasps_whose_fingers_sweep_just_behin
     assert bad.value.field == "occlusion_depth"
 
 
-def test_complete_hidden_drops_exactly_the_grasps_whose_hand_holds_the_guessed_far_side(detector):
+def test_complete_hidden_drops_exactly_the_grasps_whose_hand_holds_the_guessed_far_side(detector, monkeypatch):
     camera = np.array([0.5, 0.1, 0.45])
     scene, seen, _ = standing_cylinder_scene(camera)
     crop = {"workspace": ([-0.15, -0.15, 0.002], [0.15, 0.15, 0.3]), "collision_check": True}
@@ -204,6 +204,11 @@ def test_complete_hidden_drops_exactly_the_grasps_whose_hand_holds_the_guessed_f
     top_k = int(np.flatnonzero(inside)[0]) + 5  # far enough down the ranking that some are dropped
     checked = detector.detect(scene, top_k=top_k, camera_position=camera, complete_hidden=True, **crop)
     np.testing.assert_allclose(checked.grasps.position, ranked[np.flatnonzero(~inside)[:top_k]].position, atol=1e-9)
+    # Its cost is bounded: past MAX_HIDDEN_TESTS grasps judged, the search ends with what was kept.
+    monkeypatch.setattr("model.detector.MAX_HIDDEN_TESTS", top_k)
+    bounded = detector.detect(scene, top_k=top_k, camera_position=camera, complete_hidden=True, **crop)
+    judged = ranked[:top_k]
+    np.testing.assert_allclose(bounded.grasps.position, judged[~inside[:top_k]].position, atol=1e-9)
     with pytest.raises(DetectorInputError, match="complete_hidden .* needs camera_position") as bad:
         detector.detect(scene, complete_hidden=True)
     assert bad.value.field == "complete_hidden"

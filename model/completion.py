@@ -71,10 +71,10 @@ def mirror_guess(points: np.ndarray, camera, up, occlusion: OcclusionMap, floor:
         return np.zeros((0, 3))
     floor = float((points @ up).min()) if floor is None else float(floor)
     sight = points.mean(0) - camera
-    sight /= np.linalg.norm(sight)
     view = sight - (sight @ up) * up  # the horizontal line of sight
-    if np.linalg.norm(view) < 1e-6:  # seen from straight above: no side lies behind another
-        return np.zeros((0, 3))
+    if np.linalg.norm(view) < 1e-6 * max(np.linalg.norm(sight), 1e-9):  # from straight above (or inside): no side
+        return np.zeros((0, 3))  # lies behind another
+    sight /= np.linalg.norm(sight)
     view /= np.linalg.norm(view)
     side = np.cross(up, view)
     offsets = np.arange(0.0, MAX_PLANE_SEARCH, PLANE_STEP)

@@ -19,7 +19,8 @@ state are taught to the generator rather than excused in the checks. The binary 
 float32, .npy) get strategies that make valid clouds, and positive cases are kept only when they
 respect the cross-field rules the service documents (workspace_min <= workspace_max, keep_out
 boxes of 6 numbers with their lower corners below their upper ones, `up` not
-zero, clouds not all one point or one line, the camera parameters only with depth images, and no
+zero, clouds not all one point or one line, the camera parameters only with depth images, complete_hidden only
+with camera_position, and no
 scene options: they may leave fewer than min_points points, refused as documented). PLY, PCD and
 PNG bodies get strategies too.
 """
@@ -149,6 +150,8 @@ def filter_case(context, case):
         up = options.get("up")
         if isinstance(up, list) and len(up) == 3 and np.linalg.norm(np.asarray(up, dtype=float)) < 1e-6:
             return False
+        if options.get("complete_hidden") in (True, "true") and options.get("camera_position") is None:
+            return False  # the guess needs the camera: refused as documented
     return True
 
 

@@ -196,7 +196,7 @@ def protocol_params(args) -> dict:
         params["antipodal_check"] = True
     if camera:  # only when on, so folders made without it still resume
         params["camera_position"] = True
-    if getattr(args, "complete_hidden", False):  # likewise
+    if camera and getattr(args, "complete_hidden", False):  # likewise; the guess needs the camera's position
         params["complete_hidden"] = True
     return params
 
@@ -255,7 +255,7 @@ def attempt(ctx: dict, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int,
     cloud = np.concatenate([objects, table])
     camera_position = {"camera_position": camera_pose[:3, 3].tolist()} if ctx["camera_position"] else {}
     antipodal = {"antipodal_check": True} if ctx["antipodal_check"] else {}
-    completion = {"complete_hidden": True} if ctx["complete_hidden"] and camera_position else {}
+    completion = {"complete_hidden": True} if ctx["complete_hidden"] else {}  # recorded only with the camera
 
     def ask(clearance: float):
         options = detect_options(sc, ctx["clear_environment"], clearance) | camera_position | antipodal | completion

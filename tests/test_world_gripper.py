@@ -210,6 +210,8 @@ def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_ke
     # --complete-hidden is recorded only when asked, so every folder made without it still resumes.
     hidden = argparse.Namespace(clear_environment=True, clearance=None, complete_hidden=True)
     assert protocol_params(hidden)["complete_hidden"] is True
+    # The guess needs the camera: with --no-camera-position the flag is neither asked nor recorded.
+    assert "complete_hidden" not in protocol_params(argparse.Namespace(**{**vars(hidden), "camera_position": False}))
     # --no-camera-position asks as protocol 5 did, and --no-antipodal-check too as protocol 3 did: each records
     # exactly what that protocol's folders hold, so they still resume.
     no_camera = argparse.Namespace(clear_environment=True, clearance=None, antipodal_check=True, camera_position=False)

@@ -10,8 +10,8 @@ grasp, of what lies between and around its open fingers (the closing region grow
 object, or the touching parts of a few):
 1. the mirror plane's normal is the horizontal line of sight turned about the vertical by each of
    PLANE_HEADINGS_DEG (a lying cylinder is symmetric about the vertical plane through its axis, whichever
-   way it lies), and for each also that normal leant onto the line of sight (PLANE_TILTS: seen from above,
-   a lying can's hidden half is its underside). Each normal's planes are placed from the points' centroid
+   way it lies), and for each also that normal leant onto the line of sight (seen from above, a lying
+   can's hidden half is its underside). Each normal's planes are placed from the points' centroid
    outwards in PLANE_STEP steps, and judged by their mirror image: a plane that puts more than
    MAX_SEEN_FREE of the moved points where the camera saw free space (in front of the first surface along
    their line of sight, or below the lowest object point, where the objects rest) is out; of the rest,
@@ -45,10 +45,6 @@ MAX_PLANE_SEARCH = 0.1  # m: beyond the centroid; the hand opens to 98.6 mm
 # degrees: the mirror plane's normal from the horizontal line of sight. A lying cylinder is symmetric about the
 # vertical plane through its axis, whichever way it lies; a normal square to the line of sight would show nothing.
 PLANE_HEADINGS_DEG = (-60.0, -30.0, 0.0, 30.0, 60.0)
-# How far the plane's normal leans from the horizontal towards the line of sight (0: a vertical plane, as for
-# things seen from the side; 1: square to the line of sight, as for a lying can seen from above, whose hidden
-# half is its underside).
-PLANE_TILTS = (0.0, 1.0)
 NEAR_BEST = 0.9  # see mirror_guess
 MAX_SEEN_FREE = 0.02  # share of moved points allowed where the camera saw free space (noise, thin rims)
 
@@ -80,21 +76,22 @@ def mirror_guess(points: np.ndarray, camera, up, occlusion: OcclusionMap, floor:
     offsets = np.arange(0.0, MAX_PLANE_SEARCH, PLANE_STEP)
     coarse = thin(points, SEARCH_VOXEL)  # the planes are judged on fewer points
     best, best_share = None, 0.0  # (normal, plane depth) of the normal whose planes show the most
-    for tilt in PLANE_TILTS:
-        for heading in np.radians(PLANE_HEADINGS_DEG):
-            turned = np.cos(heading) * view + np.sin(heading) * side  # points away from the camera's side
-            normal = (1.0 - tilt) * turned + tilt * (sight @ view) * turned + tilt * (sight @ up) * up
-            normal /= np.linalg.norm(normal)
-            depth = (coarse - camera) @ normal
-            planes = depth.mean() + offsets
-            moved, hidden, seen_free = _mirrored(coarse, camera, normal, planes, occlusion, up, floor)[1:]
-            share = np.where(
-                seen_free.sum(1) <= MAX_SEEN_FREE * moved.sum(1), hidden.sum(1) / np.maximum(moved.sum(1), 1), 0.0
-            )
-            if share.max() > best_share:
-                # Past the plane of symmetry the image moves into the unseen space as well, so the share grows
-                # slowly beyond it: the nearest plane within NEAR_BEST of this normal's best, not the best itself.
-                best, best_share = (normal, planes[int(np.argmax(share >= NEAR_BEST * share.max()))]), share.max()
+    turned = [np.cos(h) * view + np.sin(h) * side for h in np.radians(PLANE_HEADINGS_DEG)]  # away from the camera
+    # Each heading's vertical plane (things seen from the side), then each one's plane square to the line of sight
+    # turned as much (a lying can seen from above hides its underside).
+    normals = turned + [(sight @ view) * t + (sight @ up) * up for t in turned]
+    for normal in normals:
+        normal = normal / np.linalg.norm(normal)
+        depth = (coarse - camera) @ normal
+        planes = depth.mean() + offsets
+        moved, hidden, seen_free = _mirrored(coarse, camera, normal, planes, occlusion, up, floor)[1:]
+        share = np.where(
+            seen_free.sum(1) <= MAX_SEEN_FREE * moved.sum(1), hidden.sum(1) / np.maximum(moved.sum(1), 1), 0.0
+        )
+        if share.max() > best_share:
+            # Past the plane of symmetry the image moves into the unseen space as well, so the share grows
+            # slowly beyond it: the nearest plane within NEAR_BEST of this normal's best, not the best itself.
+            best, best_share = (normal, planes[int(np.argmax(share >= NEAR_BEST * share.max()))]), share.max()
     if best is None:
         return np.zeros((0, 3))
     images, _, hidden, _ = _mirrored(points, camera, best[0], np.array([best[1]]), occlusion, up, floor)
@@ -137,12 +134,9 @@ class HiddenSides:
         lower, upper = gripper.closing_box(opening)
         upper = upper + [REGION_GROWTH, 0.0, REGION_GROWTH]
         lower = lower - [0.0, 0.0, REGION_GROWTH]
-        out = []
-        for m in range(len(grasps)):
-            coords = grasp_frame_coordinates(self.points, grasps[m : m + 1])[:, 0].T
-            region = np.all((coords >= lower) & (coords <= upper), axis=1)
-            out.append(mirror_guess(self.points[region], self.camera, self.up, self.occlusion, self.floor))
-        return out
+        coords = grasp_frame_coordinates(self.points, grasps)  # (3, M, N)
+        inside = np.all((coords >= lower[:, None, None]) & (coords <= upper[:, None, None]), axis=0)
+        return [mirror_guess(self.points[row], self.camera, self.up, self.occlusion, self.floor) for row in inside]
 
     def collides(
         self, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, opening=None, margin: float = 0.0

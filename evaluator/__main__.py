@@ -149,6 +149,12 @@ def _protocol(p):
         "choice rule's scenes or the held-out set, at 20 times the other filters' cost (docs/results-history.md)",
     )
     p.add_argument(
+        "--outline-check",
+        action="store_true",
+        help="with --antipodal-check, ask the service to judge also a finger sliding on a seen face (a flat "
+        "object's top) by that face's outline (its outline_check)",
+    )
+    p.add_argument(
         "--antipodal-check",
         action=argparse.BooleanOptionalAction,
         default=True,

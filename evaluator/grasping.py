@@ -77,6 +77,7 @@ def worker_context(config: dict) -> dict:
         "clearance": float(config.get("clearance", CLEARANCE)),
         "camera_position": bool(config.get("camera_position", False)),
         "antipodal_check": bool(config.get("antipodal_check", False)),
+        "outline_check": bool(config.get("outline_check", False)),
         "complete_hidden": bool(config.get("complete_hidden", False)),
         "min_points": int(info.get("min_points", 1)),
         "images": Path(config["out"]) / "images",
@@ -194,6 +195,8 @@ def protocol_params(args) -> dict:
     }
     if antipodal:
         params["antipodal_check"] = True
+        if getattr(args, "outline_check", False):  # only when on, so folders made without it still resume
+            params["outline_check"] = True
     if camera:  # only when on, so folders made without it still resume
         params["camera_position"] = True
     if camera and getattr(args, "complete_hidden", False):  # likewise; the guess needs the camera's position
@@ -255,6 +258,8 @@ def attempt(ctx: dict, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int,
     cloud = np.concatenate([objects, table])
     camera_position = {"camera_position": camera_pose[:3, 3].tolist()} if ctx["camera_position"] else {}
     antipodal = {"antipodal_check": True} if ctx["antipodal_check"] else {}
+    if ctx["outline_check"]:  # recorded only with the antipodal test, which it extends
+        antipodal["outline_check"] = True
     completion = {"complete_hidden": True} if ctx["complete_hidden"] else {}  # recorded only with the camera
 
     def ask(clearance: float):

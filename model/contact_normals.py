@@ -26,7 +26,9 @@ other contacts.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from .geometry import Grasps
 from .gripper import DEFAULT_GRIPPER, GripperSpec, grasp_frame_coordinates
@@ -41,6 +43,14 @@ GRASP_BLOCK = 64  # grasps per (3, grasps, points) coordinate block
 # The simulated (and a typical rubber-padded) finger's friction against household goods is mu 0.5: a
 # contact normal within atan(0.5) = 26.6 degrees of the closing axis holds.
 MIN_PAD_COS = float(np.cos(np.arctan(0.5)))
+# The seen face a sliding first contact lies on (FaceOutlines): points whose normals lie within FACE_COS of
+# the contact's, within FACE_THICKNESS of its plane and FACE_RADIUS of it, linked to it in steps of FACE_LINK.
+FACE_COS = 0.9  # 26 degrees
+FACE_THICKNESS = 0.003  # m
+FACE_RADIUS = 0.04  # m: beyond the widest opening's half from a rim, so the near outline is all there
+FACE_LINK = 0.006  # m: a gap wider than this (between two touching objects' faces, too) ends the face
+MIN_FACE_POINTS = 8  # fewer make no outline
+OUTLINE_SPAN = 0.004  # m of the outline either side of a contact that give the side's direction there
 
 
 class SurfaceNormals:
@@ -72,6 +82,104 @@ class SurfaceNormals:
         return self.normals[idx]
 
 
+class FaceOutlines:
+    """The outlines of a cloud's seen faces, found on demand from a point on each and kept (by that point).
+
+    For the extruded shapes of household goods (a card, a box, a disc or a can lying flat) the sides stand
+    square to the face one view sees, so where a finger sliding on that face meets the object is told by
+    the face's outline: the side under the pad has the outline's outward normal there. A face is the points
+    linked to the seed in FACE_LINK steps whose normals agree with the seed's and that lie in its plane
+    (FACE_COS, FACE_THICKNESS), within FACE_RADIUS; its outline the convex hull of them in that plane."""
+
+    def __init__(self, normals: SurfaceNormals):
+        self.normals = normals
+        self.faces: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
+
+    def face(self, seed: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """(unit normal, (K, 3) outline corners in order) of the face through point `seed`, or None."""
+        if seed not in self.faces:
+            self.faces[seed] = self._outline(seed)
+        return self.faces[seed]
+
+    def _outline(self, seed: int):
+        points, tree = self.normals.points, self.normals.tree
+        n = self.normals[np.array([seed])][0]
+        if not np.isfinite(n).all():
+            return None
+        near = np.asarray(tree.query_ball_point(points[seed], FACE_RADIUS), dtype=np.int64)
+        offset = points[near] - points[seed]
+        near = near[np.abs(offset @ n) <= FACE_THICKNESS]
+        near = near[np.abs(np.nan_to_num(self.normals[near] @ n)) >= FACE_COS]
+        if len(near) < MIN_FACE_POINTS:
+            return None
+        pairs = cKDTree(points[near]).query_pairs(FACE_LINK, output_type="ndarray")
+        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(near), len(near)))
+        labels = connected_components(graph, directed=False)[1]
+        face = points[near[labels == labels[np.flatnonzero(near == seed)[0]]]]
+        if len(face) < MIN_FACE_POINTS:
+            return None
+        e1 = np.linalg.svd(np.eye(3) - np.outer(n, n))[0][:, 0]  # any in-plane axis, then the one across it
+        e2 = np.cross(n, e1)
+        flat = np.stack([face @ e1, face @ e2], 1)
+        try:
+            corners = ConvexHull(flat).vertices  # counter-clockwise
+        except QhullError:  # the face's points on one line: no outline
+            return None
+        return n, face[corners]
+
+    def side_cos(self, seed: int, position: np.ndarray, rotation: np.ndarray, sign: float, upper: np.ndarray) -> float:
+        """|cos| between a finger's closing direction (`sign` times the grasp's y axis, outwards) and the side
+        it meets first on the face through point `seed`; NaN if not known. The pad (the closing box's x and z
+        half-extents `upper`) covers a strip of the face's plane; closing along the strip, it first meets the
+        outline's farthest point within it. Where that is a corner, the side is the corner's edge nearer square
+        to the pad (the object turns onto it); where the strip's border cuts the outline, the edge it cuts. An
+        edge's direction is taken over OUTLINE_SPAN of the outline, so the short cuts a hull of sampled points
+        makes across a corner are not taken for sides."""
+        found = self.face(seed)
+        if found is None:
+            return np.nan
+        n, corners = found
+        closing = sign * rotation[:, 1]
+        along = closing - (closing @ n) * n  # the closing direction in the face's plane
+        in_plane = np.linalg.norm(along)
+        if in_plane < 1e-9:
+            return np.nan
+        e1 = along / in_plane
+        e2 = np.cross(n, e1)
+        across = np.abs(rotation.T @ e2)  # the strip's half-width: the pad's footprint seen along e2
+        half = upper[0] * across[0] + upper[2] * across[2]
+        q = np.stack([(corners - position) @ e1, (corners - position) @ e2], 1)
+        edge = np.roll(q, -1, axis=0) - q  # edge k runs from corner k to corner k + 1
+        length = np.linalg.norm(edge, axis=1)
+        start = np.concatenate([[0.0], np.cumsum(length)[:-1]])  # where each corner lies along the outline
+        # Candidates for the first contact: the corners within the strip, and where its borders cut the outline.
+        reach = np.where(np.abs(q[:, 1]) <= half, q[:, 0], -np.inf)
+        arc, corner = start.copy(), np.ones(len(q), dtype=bool)
+        for border in (half, -half):
+            cut = np.flatnonzero((q[:, 1] - border) * (q[:, 1] + edge[:, 1] - border) < 0)
+            t = (border - q[cut, 1]) / edge[cut, 1]
+            reach = np.concatenate([reach, q[cut, 0] + t * edge[cut, 0]])
+            arc = np.concatenate([arc, start[cut] + t * length[cut]])
+            corner = np.concatenate([corner, np.zeros(len(cut), dtype=bool)])
+        first = np.argmax(reach)
+        if not reach[first] > 0:  # the outline does not reach out past the grasp centre on this side
+            return np.nan
+
+        def at(s):  # the outline's point at arc length s, going round
+            s = s % (start[-1] + length[-1])
+            k = min(np.searchsorted(start, s, side="right") - 1, len(q) - 1)
+            return q[k] + edge[k] * (s - start[k]) / length[k]
+
+        turn = 1.0 if np.sum(q[:, 0] * edge[:, 1] - q[:, 1] * edge[:, 0]) > 0 else -1.0  # counter-clockwise: 1
+
+        def outward(d):  # the outward normal's share along e1 of a direction d along the outline
+            return turn * d[1] / max(np.linalg.norm(d), 1e-12)
+
+        here, before, after = at(arc[first]), at(arc[first] - OUTLINE_SPAN), at(arc[first] + OUTLINE_SPAN)
+        lean = max(outward(here - before), outward(after - here)) if corner[first] else outward(after - before)
+        return float(max(lean, 0.0) * in_plane)
+
+
 def pad_alignment(
     points: np.ndarray,
     grasps: Grasps,
@@ -81,9 +189,12 @@ def pad_alignment(
     band: float = CONTACT_BAND,
     outward: float = OUTWARD_SEEN,
     sliding: float = SLIDING_COS,
+    outlines: FaceOutlines | None = None,
 ) -> np.ndarray:
     """(G, 2) median |cos| between the closing axis and the surface normals where each finger (+y, -y)
-    lands; NaN where a side is not judged. `normals`: the cloud's SurfaceNormals, if they exist."""
+    lands; NaN where a side is not judged. `normals`: the cloud's SurfaceNormals, if they exist. With
+    `outlines` (FaceOutlines over the same normals), a side whose first contact slides on a seen face is
+    judged by that face's outline instead (FaceOutlines.side_cos)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     out = np.full((len(grasps), 2), np.nan)
     if not len(points) or not len(grasps):
@@ -113,6 +224,15 @@ def pad_alignment(
                 cos = cos[np.isfinite(cos) & (cos >= sliding)]
                 if len(cos):
                     out[start + g, side] = float(np.median(cos))
+            if outlines is None:
+                continue
+            for g in np.flatnonzero(inside.any(1) & np.isnan(out[start : start + len(block), side])):
+                seed = near[np.argmax(np.where(inside[g], s[g], -np.inf))]
+                closing = sign * block.rotation[g][:, 1]
+                if abs(normals[np.array([seed])][0] @ closing) < sliding:  # NaN (no normal) compares False
+                    out[start + g, side] = outlines.side_cos(
+                        int(seed), block.position[g], block.rotation[g], sign, upper
+                    )
     return out
 
 
@@ -120,13 +240,14 @@ class PadCheck:
     """The antipodal test of a posted cloud (its normals fitted once, as needed): `misaligned` marks the
     grasps where a judged finger would land on a surface leaning beyond the friction cone."""
 
-    def __init__(self, points: np.ndarray, min_cos: float = MIN_PAD_COS):
+    def __init__(self, points: np.ndarray, min_cos: float = MIN_PAD_COS, outlines: bool = False):
         self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         self.normals = SurfaceNormals(self.points) if len(self.points) else None
+        self.outlines = FaceOutlines(self.normals) if outlines and self.normals is not None else None
         self.min_cos = min_cos
 
     def misaligned(self, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, opening=None) -> np.ndarray:
         if self.normals is None:
             return np.zeros(len(grasps), dtype=bool)
-        alignment = pad_alignment(self.points, grasps, gripper, opening, normals=self.normals)
+        alignment = pad_alignment(self.points, grasps, gripper, opening, normals=self.normals, outlines=self.outlines)
         return (np.nan_to_num(alignment, nan=1.0) < self.min_cos).any(axis=1)

@@ -17,6 +17,8 @@ then select, as VGN does):
    passes the collision check, the candidates moved back along their approach by 1, 2, then 3 cm
    are tried (`_backed_off`, Detection.backed_off); with camera_position, those whose fingers sweep
    through space just behind a surface the camera saw, where a hidden neighbour may be (model.occlusion), and
+   with antipodal_check those whose fingers would land on a surface leaning beyond the friction cone (with
+   outline_check also judged on the outlines of seen faces; model.contact_normals), and
    with complete_hidden also those whose hand holds the guessed unseen side of what it grasps (model.completion);
    the first top_k survivors,
    with their widths. Everything but the network's output is undone on the grasps, which come
@@ -273,6 +275,7 @@ class Detector:
         camera_position=None,
         occlusion_depth: float = OCCLUSION_DEPTH,
         antipodal_check: bool = False,
+        outline_check: bool = False,
         complete_hidden: bool = False,
     ) -> None:
         """Raise DetectorInputError for the first bad argument, exactly as detect_batch would, without
@@ -349,6 +352,7 @@ class Detector:
         camera_position=None,
         occlusion_depth: float = OCCLUSION_DEPTH,
         antipodal_check: bool = False,
+        outline_check: bool = False,
         complete_hidden: bool = False,
     ) -> list[Detection]:
         """Grasps for each cloud, best first, in its own frame; one call for all clouds (as fast per cloud
@@ -371,6 +375,9 @@ class Detector:
             squeeze would push the object out. Sides the view did not see are not judged. It looks at the
             objects only: the points in the workspace and in no keep_out box (a table or wall point beside
             an object's edge would tilt that edge's normals, and is not where a finger lands).
+        outline_check: the antipodal test (on whether or not antipodal_check is) also judging a finger whose
+            first contact slides on a seen face, such as a flat object's top: by that face's outline, the side
+            under the pad standing square to the face (model.contact_normals.FaceOutlines).
         complete_hidden: with camera_position, drop grasps whose open hand holds a point
             of the guessed unseen side of what lies between and around its fingers: those points mirrored about the
             plane behind them that best agrees with what the camera saw (model.completion), so that a finger does
@@ -398,6 +405,7 @@ class Detector:
             camera_position=camera_position,
             occlusion_depth=occlusion_depth,
             antipodal_check=antipodal_check,
+            outline_check=outline_check,
             complete_hidden=complete_hidden,
         )
         top_k = int(top_k)
@@ -413,6 +421,7 @@ class Detector:
                 inside = in_boxes(pts, keep_out)
                 fixtures[i] = pts[inside] if inside.any() else None
         objects = cropped  # what the fingers may land on: the antipodal test's points
+        antipodal_check = antipodal_check or outline_check
         if keep_out and (antipodal_check or complete_hidden):  # the table and walls are no object to mirror
             objects = [pts[~in_boxes(pts, keep_out)] for pts in cropped]
         runnable = [i for i, pts in enumerate(cropped) if len(pts) >= self.min_points]
@@ -449,7 +458,7 @@ class Detector:
                     unseen = (OcclusionMap(checked[i], camera_position), occlusion_depth)
                     if complete_hidden:
                         hidden = HiddenSides(objects[i], camera_position, unseen[0], up)
-                pads = PadCheck(objects[i]) if antipodal_check else None
+                pads = PadCheck(objects[i], outlines=outline_check) if antipodal_check else None
                 tests = {"margin": collision_margin, "unseen": unseen, "pads": pads, "hidden": hidden}
                 grasps[i], seconds = self._select(*selection, **tests)
                 collision_s += seconds

@@ -446,6 +446,7 @@ def detector_kwargs(opts: DetectOptions, max_collision_tests: int) -> dict:
         "camera_position": opts.camera_position,
         "occlusion_depth": opts.occlusion_depth,
         "antipodal_check": opts.antipodal_check,
+        "outline_check": opts.outline_check,
         "complete_hidden": opts.complete_hidden,
     }
 

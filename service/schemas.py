@@ -118,6 +118,14 @@ class DetectOptions(BaseModel):
         "are judged: those in the workspace box and in no keep_out box (a table seen beside a thin object would "
         "tilt its edge's normals). Default: no such test.",
     )
+    outline_check: bool = Field(
+        False,
+        description="The antipodal test (as antipodal_check, which it turns on) also judging a finger whose first "
+        "contact slides on a seen face, such as a flat object's top: the side under the pad is taken to stand "
+        "square to that face, along the face's outline where the pad's strip first meets it (at a corner, the "
+        "corner's edge nearer square to the pad). A card or disc closed across a corner or off its centre line "
+        "leans past the cone there, and slips out when lifted. Default: no such test.",
+    )
     complete_hidden: bool = Field(
         False,
         description="With camera_position: drop grasps whose open hand holds a point of the guessed unseen side of "

@@ -186,6 +186,28 @@ def thin_rod_scene(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 THIN_ROD_RADIUS = 0.005  # m
 
+CARD_HALF = (0.03, 0.02, 0.004)  # m: card_scene's card, 60 x 40 x 8 mm
+
+
+def card_scene(seed: int = 0, disc: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(scene, the card's points): a 60 x 40 x 8 mm card (or, with `disc`, a disc of 30 mm radius as thick)
+    lying on a 30 x 30 cm table, as a camera straight above sees it: its top face and the table around it,
+    none of its sides. float32."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    hx, hy, hz = CARD_HALF
+    top = rng.uniform(-1, 1, (3000, 2)) * [hx, hy] if not disc else rng.uniform(-1, 1, (3000, 2)) * hx
+    under = (np.abs(top[:, 0]) <= hx) & (np.abs(top[:, 1]) <= hy) if not disc else np.hypot(*top.T) <= hx
+    top = np.column_stack([top[under], np.full(under.sum(), 2 * hz)])
+    table = np.column_stack([rng.uniform(-0.15, 0.15, (6000, 2)), np.zeros(6000)])
+    if disc:
+        table = table[np.hypot(table[:, 0], table[:, 1]) > hx]
+    else:
+        table = table[(np.abs(table[:, 0]) > hx) | (np.abs(table[:, 1]) > hy)]
+    return np.concatenate([top, table]).astype(np.float32), top.astype(np.float32)
+
+
 PLATE_THICKNESS = 0.0045  # m
 
 

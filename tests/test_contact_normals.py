@@ -2,7 +2,7 @@
 within the fingers' friction cone of the closing axis."""
 
 import numpy as np
-from conftest import THIN_ROD_RADIUS, box_scene, lying_cylinder_scene, seen_faces, thin_rod_scene
+from conftest import CARD_HALF, THIN_ROD_RADIUS, box_scene, card_scene, lying_cylinder_scene, seen_faces, thin_rod_scene
 
 from model.contact_normals import MIN_PAD_COS, PadCheck, pad_alignment
 from model.geometry import Grasps
@@ -69,3 +69,44 @@ def test_nothing_posted_near_a_grasp_judges_nothing():
     assert not PadCheck(np.zeros((0, 3))).misaligned(g)[0]
     far = lying_cylinder_scene() + [1.0, 0, 0]
     assert np.isnan(pad_alignment(far, g)).all()
+
+
+def test_a_card_seen_from_above_is_judged_by_its_outline_square_across_it_and_askew_across_its_corner():
+    # Only the card's top face is posted: each pad's first contact slides on it, so the points alone judge
+    # neither side. The outline does: across the card's width the pads meet its long sides square; along its
+    # diagonal they meet its corners, whose edges nearer square lean 34 degrees off (cos 0.83), beyond the cone.
+    _, card = card_scene()
+    hx, hy, hz = CARD_HALF
+    centre, down = [0, 0, hz], [0, 0, -1]
+    across = grasp(centre, approach=down, closing=[0, 1, 0])
+    diagonal = grasp(centre, approach=down, closing=[hx, hy, 0])
+    turned = grasp(centre, approach=down, closing=[np.sin(np.radians(10)), np.cos(np.radians(10)), 0])
+    for g in (across, diagonal, turned):
+        assert np.isnan(pad_alignment(card, g)).all()
+        assert not PadCheck(card).misaligned(g)[0]
+    check = PadCheck(card, outlines=True)
+    np.testing.assert_allclose(pad_alignment(card, across, outlines=check.outlines)[0], 1.0, atol=0.01)
+    np.testing.assert_allclose(
+        pad_alignment(card, diagonal, outlines=check.outlines)[0], hx / np.hypot(hx, hy), atol=0.03
+    )
+    # 10 degrees off square, the pads meet the long sides at cos 10 degrees: within the cone.
+    np.testing.assert_allclose(
+        pad_alignment(card, turned, outlines=check.outlines)[0], np.cos(np.radians(10)), atol=0.01
+    )
+    assert check.misaligned(diagonal)[0]
+    assert not check.misaligned(across)[0] and not check.misaligned(turned)[0]
+
+
+def test_a_disc_closed_off_its_centre_line_is_refused_once_the_pads_strip_misses_its_widest_line():
+    # A 20 mm tall pad from above covers a strip 10 mm either side of the closing line. While the disc's
+    # widest line along the closing axis lies in that strip, the pads meet it square; beyond, they meet it at
+    # the strip's border, leaning by asin((offset - 10 mm) / 30 mm) (the sampled outline lies a little inside).
+    _, disc = card_scene(disc=True)
+    check = PadCheck(disc, outlines=True)
+    radius, hz = CARD_HALF[0], CARD_HALF[2]
+    for offset, lean_sin in ((0.008, 0.0), (0.015, 0.005 / radius), (0.025, 0.015 / radius)):
+        g = grasp([offset, 0, hz], approach=[0, 0, -1], closing=[0, 1, 0])
+        alignment = pad_alignment(disc, g, outlines=check.outlines)[0]
+        np.testing.assert_allclose(alignment, np.sqrt(1 - lean_sin**2), atol=0.03)
+        assert check.misaligned(g)[0] == (alignment < MIN_PAD_COS).any()
+    assert check.misaligned(grasp([0.025, 0, hz], approach=[0, 0, -1], closing=[0, 1, 0]))[0]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from conftest import lying_cylinder_scene, standing_cylinder_scene, thin_rod_scene
+from conftest import card_scene, lying_cylinder_scene, standing_cylinder_scene, thin_rod_scene
 
 from model.checkpoint import WEIGHTS, load_checkpoint, save_checkpoint
 from model.completion import HiddenSides
@@ -237,6 +237,21 @@ def test_antipodal_check_judges_the_objects_not_the_table(detector):
             assert (misaligned != PadCheck(scene).misaligned(ranked)).any(), "the scene should tell the two apart"
         top_k = int(np.flatnonzero(misaligned)[0]) + 5
         checked = detector.detect(scene, top_k=top_k, antipodal_check=True, **options).grasps
+        np.testing.assert_allclose(checked.position, ranked[np.flatnonzero(~misaligned)[:top_k]].position, atol=1e-9)
+
+
+def test_outline_check_drops_exactly_the_grasps_whose_pads_meet_a_seen_faces_outline_askew(detector):
+    # A card seen from above, cropped above the table: the sides its points leave unjudged, its top face's
+    # outline judges.
+    scene, card = card_scene()
+    crop = {"workspace": ([-0.15, -0.15, 0.002], [0.15, 0.15, 0.3])}
+    ranked = detector.detect(scene, top_k=400, **crop).grasps
+    misaligned = PadCheck(card, outlines=True).misaligned(ranked)
+    plain = PadCheck(card).misaligned(ranked)
+    assert (misaligned >= plain).all() and (misaligned & ~plain).any(), "the outlines judge more sides, no fewer"
+    top_k = int(np.flatnonzero(misaligned)[0]) + 5  # far enough down the ranking that some are dropped
+    for options in ({"outline_check": True}, {"outline_check": True, "antipodal_check": True}):
+        checked = detector.detect(scene, top_k=top_k, **crop, **options).grasps
         np.testing.assert_allclose(checked.position, ranked[np.flatnonzero(~misaligned)[:top_k]].position, atol=1e-9)
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, SEEN_FROM, box_scene, lying_cylinder_scene, plate_scene, seen_faces
+from conftest import REPO, SEEN_FROM, box_scene, card_scene, lying_cylinder_scene, plate_scene, seen_faces
 
 from model.contact_normals import PadCheck
 from model.geometry import Grasps, quaternion_to_matrix
@@ -244,6 +244,21 @@ def test_antipodal_check_drops_exactly_the_grasps_whose_fingers_land_on_a_seen_s
     # Not a yes or no: refused by name.
     r = http.post("/detect", json={"points": scene.tolist(), "antipodal_check": "perhaps"})
     assert r.status_code == 422 and "antipodal_check" in r.text, r.text
+
+
+def test_outline_check_drops_exactly_the_grasps_whose_pads_meet_a_seen_faces_outline_askew(http):
+    scene, card = card_scene()
+    crop = {"workspace_min": [-0.15, -0.15, 0.002], "workspace_max": [0.15, 0.15, 0.3]}
+    candidates = as_grasps(detect(http, scene, top_k=100, **crop))
+    misaligned = PadCheck(card, outlines=True).misaligned(candidates)
+    top_k = int(np.flatnonzero(misaligned)[0]) + 5
+    checked = detect(http, scene, top_k=top_k, outline_check=True, **crop)
+    np.testing.assert_allclose(
+        as_grasps(checked).position, candidates[np.flatnonzero(~misaligned)[:top_k]].position, atol=1e-9
+    )
+    box = [(name, v) for name, corner in crop.items() for v in corner]  # a list: one query parameter per value
+    binary = detect_binary(http, scene, [("top_k", top_k), ("outline_check", "true"), *box])
+    assert binary["grasps"] == checked["grasps"]
 
 
 def test_a_flat_object_gets_grasps_backed_off_from_the_table_with_a_warning(http):

@@ -9,7 +9,10 @@ Detector.detect with the shipped checkpoint (1 torch thread), timed interleaved 
   evaluator's clutter attempts ask, without and with a keep-out box around the wall;
 - seen faces: the box scene as a camera up and to the side sees it (4096 points, its far faces left out),
   without and with that camera's position (the occlusion test), with the antipodal test, with both
-  (what the evaluator asks since its protocol 6), and with both and the guessed unseen sides (complete_hidden);
+  (what the evaluator asks since its protocol 6), and with both and the guessed unseen sides (complete_hidden)
+  or the seen faces' outlines (outline_check);
+- card: a 6x4 cm card 8 mm thick seen from straight above (tests' card_scene), as protocol 6 asks, without and
+  with outline_check (every pad there slides on the top face, so the outlines judge them all);
 - flat: a 5 mm plate on the table, whose candidates all dip into the table, so the detector backs
   them off (Detector._backed_off), against the same request on the 10 cm box, which finds free
   grasps at once.
@@ -29,11 +32,13 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 
 import numpy as np  # noqa: E402
-from conftest import SEEN_FROM, box_scene, seen_faces  # noqa: E402
+from conftest import SEEN_FROM, box_scene, card_scene, seen_faces  # noqa: E402
 
 from model.detector import Detector  # noqa: E402
 
 BOX = ([-0.25, -0.25, 0.002], [0.25, 0.25, 0.3])
+PROTOCOL_6 = {"antipodal_check": True}  # with camera_position: what the evaluator asks since its protocol 6
+ABOVE = (0.0, 0.0, 0.5)  # card_scene's camera
 
 
 def plate_scene(seed: int = 0) -> np.ndarray:
@@ -82,6 +87,15 @@ def main() -> int:
             checked
             | {"workspace": BOX, "camera_position": SEEN_FROM, "antipodal_check": True, "complete_hidden": True},
         ),
+        "seen faces, + both + outline_check": (
+            seen_faces(box_scene(4096)),
+            checked | {"workspace": BOX, "camera_position": SEEN_FROM, "antipodal_check": True, "outline_check": True},
+        ),
+        "card, protocol 6": (card_scene()[0], checked | {"workspace": BOX, **PROTOCOL_6, "camera_position": ABOVE}),
+        "card, + outline_check": (
+            card_scene()[0],
+            checked | {"workspace": BOX, **PROTOCOL_6, "camera_position": ABOVE, "outline_check": True},
+        ),
         "box on the table (free at once)": (box_scene(2048, seed=1), checked | {"workspace": BOX}),
         "flat plate (backed off)": (plate_scene(), checked | {"workspace": BOX}),
     }
@@ -101,13 +115,18 @@ def main() -> int:
         n, back = times[name + " #"]
         print(f"{name:36s} {statistics.median(t):8.1f} {t[int(0.95 * (len(t) - 1))]:8.1f}  {n:6d}  {back:g}")
     med = {name: statistics.median(times[name]) for name in cases}
-    names = list(cases)
-    print(f"keep-out box / without: {med[names[1]] / med[names[0]]:.2f}x")
-    print(f"occlusion test (camera_position) / without: {med[names[3]] / med[names[2]]:.2f}x")
-    print(f"antipodal test (antipodal_check) / without: {med[names[4]] / med[names[2]]:.2f}x")
-    print(f"both tests (the evaluator's protocol 6) / without: {med[names[5]] / med[names[2]]:.2f}x")
-    print(f"+ complete_hidden / protocol 6: {med[names[6]] / med[names[5]]:.2f}x")
-    print(f"backed off (flat plate) / free at once (box): {med[names[8]] / med[names[7]]:.2f}x")
+    ratios = [
+        ("keep-out box / without", "bin, + keep-out box", "bin"),
+        ("occlusion test (camera_position) / without", "seen faces, + camera_position", "seen faces"),
+        ("antipodal test (antipodal_check) / without", "seen faces, + antipodal_check", "seen faces"),
+        ("both tests (the evaluator's protocol 6) / without", "seen faces, + both", "seen faces"),
+        ("+ complete_hidden / protocol 6", "seen faces, + both + complete_hidden", "seen faces, + both"),
+        ("+ outline_check / protocol 6", "seen faces, + both + outline_check", "seen faces, + both"),
+        ("card: + outline_check / protocol 6", "card, + outline_check", "card, protocol 6"),
+        ("backed off (flat plate) / free at once (box)", "flat plate (backed off)", "box on the table (free at once)"),
+    ]
+    for label, a, b in ratios:
+        print(f"{label}: {med[a] / med[b]:.2f}x")
     return 0
 
 

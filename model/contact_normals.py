@@ -26,8 +26,7 @@ other contacts.
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
+from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from .geometry import Grasps
@@ -44,11 +43,11 @@ GRASP_BLOCK = 64  # grasps per (3, grasps, points) coordinate block
 # contact normal within atan(0.5) = 26.6 degrees of the closing axis holds.
 MIN_PAD_COS = float(np.cos(np.arctan(0.5)))
 # The seen face a sliding first contact lies on (FaceOutlines): points whose normals lie within FACE_COS of
-# the contact's, within FACE_THICKNESS of its plane and FACE_RADIUS of it, linked to it in steps of FACE_LINK.
+# the contact's, within FACE_THICKNESS of its plane and FACE_RADIUS of it, joined to it through FACE_CELL squares.
 FACE_COS = 0.9  # 26 degrees
 FACE_THICKNESS = 0.003  # m
 FACE_RADIUS = 0.04  # m: beyond the widest opening's half from a rim, so the near outline is all there
-FACE_LINK = 0.006  # m: a gap wider than this (between two touching objects' faces, too) ends the face
+FACE_CELL = 0.004  # m: an empty square (a gap between two objects' faces, too) ends the face
 MIN_FACE_POINTS = 8  # fewer make no outline
 OUTLINE_SPAN = 0.004  # m of the outline either side of a contact that give the side's direction there
 
@@ -83,49 +82,56 @@ class SurfaceNormals:
 
 
 class FaceOutlines:
-    """The outlines of a cloud's seen faces, found on demand from a point on each and kept (by that point).
+    """The outlines of a cloud's seen faces, found on demand from a point on each and kept for every point on it.
 
     For the extruded shapes of household goods (a card, a box, a disc or a can lying flat) the sides stand
     square to the face one view sees, so where a finger sliding on that face meets the object is told by
     the face's outline: the side under the pad has the outline's outward normal there. A face is the points
-    linked to the seed in FACE_LINK steps whose normals agree with the seed's and that lie in its plane
-    (FACE_COS, FACE_THICKNESS), within FACE_RADIUS; its outline the convex hull of them in that plane."""
+    whose normals agree with the seed's and that lie in its plane (FACE_COS, FACE_THICKNESS), within
+    FACE_RADIUS, and joined to the seed through FACE_CELL squares of its plane that hold one (touching at an
+    edge or a corner); its outline the convex hull of them in that plane. A later seed on a face found
+    before gets that face: a face is found once, not once per grasp."""
 
     def __init__(self, normals: SurfaceNormals):
         self.normals = normals
-        self.faces: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
+        self.found: list[tuple[np.ndarray, np.ndarray] | None] = []
+        self.face_of = np.full(len(normals.points), -1)  # index into `found` of a point's face; -1 not yet
 
     def face(self, seed: int) -> tuple[np.ndarray, np.ndarray] | None:
         """(unit normal, (K, 3) outline corners in order) of the face through point `seed`, or None."""
-        if seed not in self.faces:
-            self.faces[seed] = self._outline(seed)
-        return self.faces[seed]
+        if self.face_of[seed] < 0:
+            members, outline = self._outline(seed)
+            self.face_of[members] = len(self.found)
+            self.found.append(outline)
+        return self.found[self.face_of[seed]]
 
-    def _outline(self, seed: int):
+    def _outline(self, seed: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+        """(the points on the face through `seed`, its outline or None)."""
         points, tree = self.normals.points, self.normals.tree
         n = self.normals[np.array([seed])][0]
         if not np.isfinite(n).all():
-            return None
+            return np.array([seed]), None
         near = np.asarray(tree.query_ball_point(points[seed], FACE_RADIUS), dtype=np.int64)
-        offset = points[near] - points[seed]
-        near = near[np.abs(offset @ n) <= FACE_THICKNESS]
+        near = near[np.abs((points[near] - points[seed]) @ n) <= FACE_THICKNESS]
         near = near[np.abs(np.nan_to_num(self.normals[near] @ n)) >= FACE_COS]
-        if len(near) < MIN_FACE_POINTS:
-            return None
-        pairs = cKDTree(points[near]).query_pairs(FACE_LINK, output_type="ndarray")
-        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(near), len(near)))
-        labels = connected_components(graph, directed=False)[1]
-        face = points[near[labels == labels[np.flatnonzero(near == seed)[0]]]]
-        if len(face) < MIN_FACE_POINTS:
-            return None
         e1 = np.linalg.svd(np.eye(3) - np.outer(n, n))[0][:, 0]  # any in-plane axis, then the one across it
         e2 = np.cross(n, e1)
-        flat = np.stack([face @ e1, face @ e2], 1)
+        flat = (points[near] - points[seed]) @ np.column_stack([e1, e2])
+        cell = np.floor(flat / FACE_CELL).astype(np.int64)
+        cell -= cell.min(0)
+        grid = np.zeros(cell.max(0) + 1, dtype=bool)
+        grid[cell[:, 0], cell[:, 1]] = True
+        labels = ndimage.label(grid, structure=np.ones((3, 3)))[0]
+        at = labels[cell[:, 0], cell[:, 1]]
+        members = near[at == at[np.flatnonzero(near == seed)[0]]]
+        if len(members) < MIN_FACE_POINTS:
+            return np.array([seed]), None
+        flat = points[members] @ np.column_stack([e1, e2])
         try:
             corners = ConvexHull(flat).vertices  # counter-clockwise
         except QhullError:  # the face's points on one line: no outline
-            return None
-        return n, face[corners]
+            return members, None
+        return members, (n, points[members[corners]])
 
     def side_cos(self, seed: int, position: np.ndarray, rotation: np.ndarray, sign: float, upper: np.ndarray) -> float:
         """|cos| between a finger's closing direction (`sign` times the grasp's y axis, outwards) and the side

@@ -4,7 +4,7 @@ within the fingers' friction cone of the closing axis."""
 import numpy as np
 from conftest import CARD_HALF, THIN_ROD_RADIUS, box_scene, card_scene, lying_cylinder_scene, seen_faces, thin_rod_scene
 
-from model.contact_normals import MIN_PAD_COS, PadCheck, pad_alignment
+from model.contact_normals import MIN_PAD_COS, FaceOutlines, PadCheck, SurfaceNormals, pad_alignment
 from model.geometry import Grasps
 
 RADIUS = 0.03  # lying_cylinder_scene's
@@ -110,3 +110,18 @@ def test_a_disc_closed_off_its_centre_line_is_refused_once_the_pads_strip_misses
         np.testing.assert_allclose(alignment, np.sqrt(1 - lean_sin**2), atol=0.03)
         assert check.misaligned(g)[0] == (alignment < MIN_PAD_COS).any()
     assert check.misaligned(grasp([0.025, 0, hz], approach=[0, 0, -1], closing=[0, 1, 0]))[0]
+
+
+def test_a_neighbours_face_beside_a_gap_is_not_part_of_the_face():
+    # Two cards at the same height, 10 mm apart: each is its own face, found once for all its points.
+    _, card = card_scene()
+    hx = CARD_HALF[0]
+    both = np.concatenate([card, card + [2 * hx + 0.01, 0, 0]]).astype(np.float64)
+    outlines = FaceOutlines(SurfaceNormals(both))
+    seed = int(np.argmax(card[:, 1]))  # on the first card's long side
+    _, corners = outlines.face(seed)
+    assert corners[:, 0].max() <= hx + 1e-9  # nothing of the other card
+    beside = int(np.argsort(np.linalg.norm(card - card[seed], axis=1))[5])  # another point of it: the same face
+    assert outlines.face(beside)[1] is corners
+    far = len(card) + seed
+    assert outlines.face(far)[1][:, 0].min() >= hx + 0.01 - 1e-9

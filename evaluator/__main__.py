@@ -150,9 +150,11 @@ def _protocol(p):
     )
     p.add_argument(
         "--outline-check",
-        action="store_true",
-        help="with --antipodal-check, ask the service to judge also a finger sliding on a seen face (a flat "
-        "object's top) by that face's outline (its outline_check)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="with --antipodal-check and --camera-position, ask the service to judge also a finger sliding on a "
+        "seen face (a flat object's top) by that face's outline (its outline_check; protocol 7); "
+        "--no-outline-check asks as protocol 6 did",
     )
     p.add_argument(
         "--antipodal-check",

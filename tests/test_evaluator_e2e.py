@@ -178,7 +178,11 @@ def test_same_seed_same_trials_whatever_the_workers(live_server, object_dirs, tm
 
 @pytest.mark.parametrize(
     ("flag", "name", "recorded"),
-    [("--no-camera-position", "protocol", 5), ("--no-antipodal-check", "protocol", 3)],
+    [
+        ("--no-outline-check", "protocol", 6),
+        ("--no-camera-position", "protocol", 5),
+        ("--no-antipodal-check", "protocol", 3),
+    ],
 )
 def test_a_filter_flag_reaches_the_service_and_is_part_of_the_run(
     live_server, object_dirs, tmp_path, flag, name, recorded

@@ -205,6 +205,7 @@ def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_ke
         "clearance": CLEARANCE,
         "antipodal_check": True,
         "camera_position": True,
+        "outline_check": True,
     }
     assert protocol_params(argparse.Namespace(clear_environment=True, clearance=0.01))["clearance"] == 0.01
     # --complete-hidden is recorded only when asked, so every folder made without it still resumes.
@@ -212,8 +213,17 @@ def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_ke
     assert protocol_params(hidden)["complete_hidden"] is True
     # The guess needs the camera: with --no-camera-position the flag is neither asked nor recorded.
     assert "complete_hidden" not in protocol_params(argparse.Namespace(**{**vars(hidden), "camera_position": False}))
-    # --no-camera-position asks as protocol 5 did, and --no-antipodal-check too as protocol 3 did: each records
-    # exactly what that protocol's folders hold, so they still resume.
+    # --no-outline-check asks as protocol 6 did, --no-camera-position (the outlines off too) as protocol 5 did,
+    # and --no-antipodal-check too as protocol 3 did: each records exactly what that protocol's folders hold, so
+    # they still resume.
+    no_outlines = argparse.Namespace(clear_environment=True, clearance=None, outline_check=False)
+    assert protocol_params(no_outlines) == {
+        "protocol": 6,
+        "clear_environment": True,
+        "clearance": CLEARANCE,
+        "antipodal_check": True,
+        "camera_position": True,
+    }
     no_camera = argparse.Namespace(clear_environment=True, clearance=None, antipodal_check=True, camera_position=False)
     assert protocol_params(no_camera) == {
         "protocol": 5,

@@ -185,8 +185,8 @@ def protocol_params(args) -> dict:
     PROTOCOL (folders without it were run before protocol 2), --clear-environment, --clearance,
     --antipodal-check, --camera-position and --outline-check. Each flag left off asks, and records, exactly
     what the earlier protocol's folders hold, so they still resume: --no-outline-check protocol 6, also
-    --no-camera-position protocol 5, and also --no-antipodal-check protocol 3. Protocol 4's folders do not: the service's test they were run
-    with is gone."""
+    --no-camera-position protocol 5, and also --no-antipodal-check protocol 3. Protocol 4's folders do not:
+    the service's test they were run with is gone."""
     clearance = CLEARANCE if getattr(args, "clearance", None) is None else float(args.clearance)
     antipodal = bool(getattr(args, "antipodal_check", True))
     camera = bool(getattr(args, "camera_position", True))

@@ -21,6 +21,12 @@ surface nearly parallel to the closing axis (|cos| below SLIDING_COS) is not whe
 pad slides along it (a box's top face, where the pad's edge crosses it) and meets whatever lies beyond,
 unseen. A judged finger's alignment is the median |cos| between the closing axis and the normals of its
 other contacts.
+
+With outlines (FaceOutlines, the service's outline_check), a finger whose first contact slides on a seen
+face is judged too: taking the object's sides to stand square to that face (a card, a box, a disc lying
+flat, seen from above), by where the pad meets the face's outline. A side the view did not see is then
+judged by the face it bounds; a shape whose sides do not stand square to it (a cone, a lying rod's round
+flank) is judged as if they did.
 """
 
 from __future__ import annotations
@@ -244,7 +250,8 @@ def pad_alignment(
 
 class PadCheck:
     """The antipodal test of a posted cloud (its normals fitted once, as needed): `misaligned` marks the
-    grasps where a judged finger would land on a surface leaning beyond the friction cone."""
+    grasps where a judged finger would land on a surface leaning beyond the friction cone; with `outlines`,
+    the sides of seen faces' outlines judged too (FaceOutlines, each face found once)."""
 
     def __init__(self, points: np.ndarray, min_cos: float = MIN_PAD_COS, outlines: bool = False):
         self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)

@@ -37,7 +37,6 @@ from conftest import SEEN_FROM, box_scene, card_scene, seen_faces  # noqa: E402
 from model.detector import Detector  # noqa: E402
 
 BOX = ([-0.25, -0.25, 0.002], [0.25, 0.25, 0.3])
-PROTOCOL_6 = {"antipodal_check": True}  # with camera_position: what the evaluator asks since its protocol 6
 ABOVE = (0.0, 0.0, 0.5)  # card_scene's camera
 
 
@@ -91,10 +90,13 @@ def main() -> int:
             seen_faces(box_scene(4096)),
             checked | {"workspace": BOX, "camera_position": SEEN_FROM, "antipodal_check": True, "outline_check": True},
         ),
-        "card, protocol 6": (card_scene()[0], checked | {"workspace": BOX, **PROTOCOL_6, "camera_position": ABOVE}),
+        "card, protocol 6": (
+            card_scene()[0],
+            checked | {"workspace": BOX, "camera_position": ABOVE, "antipodal_check": True},
+        ),
         "card, + outline_check": (
             card_scene()[0],
-            checked | {"workspace": BOX, **PROTOCOL_6, "camera_position": ABOVE, "outline_check": True},
+            checked | {"workspace": BOX, "camera_position": ABOVE, "antipodal_check": True, "outline_check": True},
         ),
         "box on the table (free at once)": (box_scene(2048, seed=1), checked | {"workspace": BOX}),
         "flat plate (backed off)": (plate_scene(), checked | {"workspace": BOX}),

@@ -104,12 +104,14 @@ def test_a_disc_closed_off_its_centre_line_is_refused_once_the_pads_strip_misses
     _, disc = card_scene(disc=True)
     check = PadCheck(disc, outlines=True)
     radius, hz = CARD_HALF[0], CARD_HALF[2]
+    refused = []
     for offset, lean_sin in ((0.008, 0.0), (0.015, 0.005 / radius), (0.025, 0.015 / radius)):
         g = grasp([offset, 0, hz], approach=[0, 0, -1], closing=[0, 1, 0])
-        alignment = pad_alignment(disc, g, outlines=check.outlines)[0]
-        np.testing.assert_allclose(alignment, np.sqrt(1 - lean_sin**2), atol=0.03)
-        assert check.misaligned(g)[0] == (alignment < MIN_PAD_COS).any()
-    assert check.misaligned(grasp([0.025, 0, hz], approach=[0, 0, -1], closing=[0, 1, 0]))[0]
+        np.testing.assert_allclose(
+            pad_alignment(disc, g, outlines=check.outlines)[0], np.sqrt(1 - lean_sin**2), atol=0.03
+        )
+        refused.append(bool(check.misaligned(g)[0]))
+    assert refused == [False, False, True]  # leaning 0, 10 and 30 degrees: only the last beyond the cone
 
 
 def test_a_neighbours_face_beside_a_gap_is_not_part_of_the_face():

@@ -54,8 +54,9 @@ CLEARANCE = 0.006
 # position goes with each cloud, so the service also drops grasps whose fingers sweep the space just behind a
 # seen surface (--camera-position, on by default; --no-camera-position asks as protocol 5 did). 7: the antipodal
 # test also judges a finger sliding on a seen face by that face's outline (--outline-check, on by default;
-# --no-outline-check asks as protocol 6 did).
-PROTOCOL = 7
+# --no-outline-check asks as protocol 6 did). 8: the service's backoff for flat objects moves grasps back in finer
+# steps, the nearest first (model.detector.BACKOFF_STEPS); every flag is recorded on or off since.
+PROTOCOL = 8
 # m: --clear-environment's keep-out boxes are a tray's walls grown by this, so every point seen on a wall
 # (depth quantisation puts some 0.7 mm off its face) lies in one
 FIXTURE_MARGIN = 0.0015
@@ -183,26 +184,23 @@ class Attempt:
 def protocol_params(args) -> dict:
     """The run parameters of how an attempt asks for and filters grasps, so a folder never mixes two ways:
     PROTOCOL (folders without it were run before protocol 2), --clear-environment, --clearance,
-    --antipodal-check, --camera-position and --outline-check. Each flag left off asks, and records, exactly
-    what the earlier protocol's folders hold, so they still resume: --no-outline-check protocol 6, also
-    --no-camera-position protocol 5, and also --no-antipodal-check protocol 3. Protocol 4's folders do not:
-    the service's test they were run with is gone."""
+    --antipodal-check, --camera-position and --outline-check, each recorded on or off (--complete-hidden only
+    when on). A flag left off asks as an earlier protocol did (--no-outline-check as 6, also
+    --no-camera-position as 5, also --no-antipodal-check as 3), but folders of earlier protocols do not resume:
+    the service's backoff they were run with is gone (protocol 8)."""
     clearance = CLEARANCE if getattr(args, "clearance", None) is None else float(args.clearance)
     antipodal = bool(getattr(args, "antipodal_check", True))
     camera = bool(getattr(args, "camera_position", True))
     outlines = antipodal and camera and bool(getattr(args, "outline_check", True))  # it extends protocol 6
     params = {
-        "protocol": (PROTOCOL if outlines else 6 if camera else 5) if antipodal else 3,
+        "protocol": PROTOCOL,
         "clear_environment": bool(args.clear_environment),
         "clearance": clearance,
+        "antipodal_check": antipodal,
+        "camera_position": camera,
+        "outline_check": outlines,
     }
-    if antipodal:
-        params["antipodal_check"] = True
-    if outlines:  # only when on, so folders made without it still resume
-        params["outline_check"] = True
-    if camera:  # only when on, so folders made without it still resume
-        params["camera_position"] = True
-    if camera and getattr(args, "complete_hidden", False):  # likewise; the guess needs the camera's position
+    if camera and getattr(args, "complete_hidden", False):  # only when on; the guess needs the camera's position
         params["complete_hidden"] = True
     return params
 

@@ -14,9 +14,10 @@ then select, as VGN does):
    are dropped; greedy NMS; with collision_check those whose open gripper contains a point of
    the whole posted cloud (also outside the workspace) are dropped, and with `keep_out` boxes
    those whose open fingers hold a posted point inside one; when no candidate
-   passes the collision check, the candidates moved back along their approach by 1, 2, then 3 cm
-   are tried (`_backed_off`, Detection.backed_off); with camera_position, those whose fingers sweep
-   through space just behind a surface the camera saw, where a hidden neighbour may be (model.occlusion), and
+   passes the collision check, the candidates moved back along their approach by 2.5 mm, then 5 mm
+   and so on to 3 cm are tried, the nearest first (`_backed_off`, Detection.backed_off); with
+   camera_position, those whose fingers sweep through space just behind a surface the camera saw,
+   where a hidden neighbour may be (model.occlusion), and
    with antipodal_check those whose fingers would land on a surface leaning beyond the friction cone (with
    outline_check also judged on the outlines of seen faces; model.contact_normals), and
    with complete_hidden also those whose hand holds the guessed unseen side of what it grasps (model.completion);
@@ -58,8 +59,9 @@ MAX_SEARCH = 4096
 # pass per cloud (bench/bench_service.py, batch against single requests).
 NETWORK_CHUNK = 1
 # With collision_check, when no candidate is free: moved back along their approach by these (m), one after the
-# other, keeping those that still hold this many of the network's points between the fingers (_backed_off).
-BACKOFF_STEPS = (0.01, 0.02, 0.03)
+# other, keeping those that still hold this many of the network's points between the fingers (_backed_off). Fine
+# steps near the table: a 6 mm domino lying flat is held only by fingertips that reach below its top.
+BACKOFF_STEPS = (0.0025, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03)
 # With complete_hidden, at most this many grasps per cloud are judged by its test (about 11 ms each,
 # bench/bench_filters.py); the search ends there, so a request whose candidates it keeps refusing stays bounded.
 MAX_HIDDEN_TESTS = 512
@@ -100,7 +102,7 @@ class Detection:
     points_in_workspace: int
     points_used: int  # given to the network (resampled to its input size); 0 when the workspace held too few
     timings: dict = field(default_factory=dict)  # preprocess_s, network_s, decode_nms_s, collision_s
-    backed_off: float = 0.0  # m the grasps were moved back along their approach (Detector._backed_off); 0: not
+    backed_off: float = 0.0  # m the farthest grasp was moved back along its approach (Detector._backed_off); 0: none
 
 
 def check_box(box, what: str, field: str) -> None:
@@ -460,7 +462,7 @@ class Detector:
                         hidden = HiddenSides(objects[i], camera_position, unseen[0], up)
                 pads = PadCheck(objects[i], outlines=outline_check) if antipodal_check else None
                 tests = {"margin": collision_margin, "unseen": unseen, "pads": pads, "hidden": hidden}
-                grasps[i], seconds = self._select(*selection, **tests)
+                grasps[i], seconds, _ = self._select(*selection, **tests)
                 collision_s += seconds
                 if collision_check and len(grasps[i]) == 0:
                     grasps[i], seconds, backed_off[i] = self._backed_off(*selection, **tests)
@@ -485,25 +487,30 @@ class Detector:
         ]
 
     def _backed_off(self, cand: Grasps, net_points: np.ndarray, to_input, cloud, fixtures, top_k, *options, **tests):
-        """When no candidate's open hand is clear of the cloud: (grasps, seconds, the distance they were moved).
+        """When no candidate's open hand is clear of the cloud: (grasps, seconds, the farthest they were moved).
         The MAX_SEARCH best candidates, moved back along their approach by each of BACKOFF_STEPS in turn, through
         the same selection (the steps share one more collision budget) with those that no longer hold
-        MIN_HELD_POINTS of the network's points between the fingers dropped first; the first step that gives any. A flat
-        object on the table is the case: the network centres the hand on it, and the fingertips would dip into
-        the table."""
+        MIN_HELD_POINTS of the network's points between the fingers dropped first; each step's grasps follow the
+        nearer steps', apart from them as NMS keeps grasps, until top_k. A flat object on the table is the case:
+        the network centres the hand on it, where the fingertips would dip into the table, and a hand raised
+        farther than the table needs holds less of the object's side, or, on a thin one, none."""
         max_opening, budget, *nms = options
         ranked = cand[best_first(cand.score, MAX_SEARCH)[0][:MAX_SEARCH]]
         share = None if budget is None else budget // len(BACKOFF_STEPS)
-        seconds = 0.0
+        left = np.arange(len(ranked))  # the candidates no nearer step returned
+        apart = GreedyNMS(*nms)
+        found: list[Grasps] = []
+        seconds, distance = 0.0, 0.0
         for back in BACKOFF_STEPS:
-            moved = Grasps(ranked.position - back * ranked.approach, ranked.rotation, ranked.width, ranked.score)
-            kept, t = self._select(
+            moved = ranked[left]
+            moved.position -= back * moved.approach
+            kept, t, picked = self._select(
                 moved,
                 net_points,
                 to_input,
                 cloud,
                 fixtures,
-                top_k,
+                top_k - sum(map(len, found)),
                 max_opening,
                 share,
                 *nms,
@@ -511,9 +518,14 @@ class Detector:
                 **tests,  # margin, unseen, pads, hidden: as _select takes them
             )
             seconds += t
+            left = np.delete(left, picked)
+            kept = kept[apart.keep(kept.position, kept.rotation)]
             if len(kept):
-                return kept, seconds, back
-        return Grasps.empty(), seconds, 0.0
+                found.append(kept)
+                distance = back
+            if sum(map(len, found)) >= top_k:
+                break
+        return Grasps.concatenate(found), seconds, distance
 
     def _select(
         self,
@@ -532,9 +544,9 @@ class Detector:
         unseen: tuple[OcclusionMap, float] | None = None,
         pads: PadCheck | None = None,
         hidden: HiddenSides | None = None,
-    ) -> tuple[Grasps, float]:
+    ) -> tuple[Grasps, float, np.ndarray]:
         """The first top_k candidates, best first, that pass the filters and survive NMS, in the
-        input frame with their widths; and the seconds spent on collision tests.
+        input frame with their widths; the seconds spent on collision tests; and their indices in `cand`.
 
         Order: max_opening, and min_held (at least that many of `net_points` between the fingers at full opening),
         drop candidates before NMS (a grasp too wide for the hand, or holding nothing, suppresses
@@ -550,19 +562,23 @@ class Detector:
         """
         # Whole arrays first: a reduction per row costs ~1.5 ms for 38,400 candidates, and is only
         # needed to find the bad ones.
+        source = np.arange(len(cand))
         if not all(np.isfinite(a).all() for a in (cand.position, cand.rotation, cand.score)):
             finite = (
                 np.isfinite(cand.position).all(1) & np.isfinite(cand.rotation).all((1, 2)) & np.isfinite(cand.score)
             )
             log.warning("dropped %d non-finite grasp candidates from the network", int((~finite).sum()))
-            cand = cand[np.flatnonzero(finite)]
+            source = np.flatnonzero(finite)  # the indices returned are `cand`'s, not the finite ones'
+            cand = cand[source]
         tests = [c for c in (cloud, fixtures) if c is not None]
         per_grasp = [t for t in (unseen, pads, hidden) if t is not None]  # tests whose cost is per grasp, not per point
         if max_opening is None and not tests and not per_grasp and not min_held:
-            kept = cand[nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)]
+            picked = nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)
+            kept = cand[picked]
             kept.width = required_opening(net_points, kept, self.gripper, WIDTH_MARGIN)
-            return kept.transformed(*to_input), 0.0
-        ranked = cand[best_first(cand.score, MAX_SEARCH)[0][:MAX_SEARCH]]  # a partial sort: as sorted_by_score
+            return kept.transformed(*to_input), 0.0, source[picked]
+        order = best_first(cand.score, MAX_SEARCH)[0][:MAX_SEARCH]  # a partial sort: as sorted_by_score
+        ranked = cand[order]
         width = np.full(len(ranked), np.nan)
         # Grasps that may be tested: each costs one test per point tested against.
         n_tested = sum(map(len, tests))
@@ -625,4 +641,4 @@ class Detector:
         out.width = (
             width[kept] if max_opening is not None else required_opening(net_points, out, self.gripper, WIDTH_MARGIN)
         )
-        return out.transformed(*to_input), collision_s
+        return out.transformed(*to_input), collision_s, source[order[kept]]

@@ -179,9 +179,9 @@ def test_same_seed_same_trials_whatever_the_workers(live_server, object_dirs, tm
 @pytest.mark.parametrize(
     ("flag", "name", "recorded"),
     [
-        ("--no-outline-check", "protocol", 6),
-        ("--no-camera-position", "protocol", 5),
-        ("--no-antipodal-check", "protocol", 3),
+        ("--no-outline-check", "outline_check", False),
+        ("--no-camera-position", "camera_position", False),
+        ("--no-antipodal-check", "antipodal_check", False),
     ],
 )
 def test_a_filter_flag_reaches_the_service_and_is_part_of_the_run(

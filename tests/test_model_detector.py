@@ -364,13 +364,16 @@ def test_non_finite_candidates_are_dropped_before_selection(detector, field, cap
     getattr(broken, field)[bad] = np.inf if field == "score" else np.nan
     frame = (np.eye(3), np.zeros(3))
     for cloud, max_opening in ((None, None), (net_points, 0.06)):
-        got, _ = detector._select(broken, net_points, frame, cloud, None, 20, max_opening, None, 0.02, 30.0)
-        expected, _ = detector._select(
+        got, _, picked = detector._select(broken, net_points, frame, cloud, None, 20, max_opening, None, 0.02, 30.0)
+        expected, _, _ = detector._select(
             cand[np.setdiff1d(np.arange(n), bad)], net_points, frame, cloud, None, 20, max_opening, None, 0.02, 30.0
         )
         assert len(got) == len(expected) > 0
         for key in ("position", "rotation", "width", "score"):
             np.testing.assert_array_equal(getattr(got, key), getattr(expected, key))
+        # The indices it returns are the broken set's own: none of the bad ones, and the same grasps.
+        assert not set(picked.tolist()) & set(bad)
+        np.testing.assert_array_equal(broken.score[picked], got.score)
     assert "dropped 3 non-finite grasp candidates" in caplog.text
 
 
@@ -442,7 +445,7 @@ def test_selection_equals_its_definition_with_the_previous_implementation(detect
     to_input = (rotation_to_z([0.2, 0.1, 1.0]).T, np.array([0.3, -0.2, 0.1]))
     cloud_in = scene @ to_input[0].T + to_input[1]  # the posted cloud, in the input frame
     top_k = 30
-    got, _ = detector._select(cand, net_points, to_input, cloud_in, None, top_k, max_opening, None, 0.02, 5.0)
+    got, _, picked = detector._select(cand, net_points, to_input, cloud_in, None, top_k, max_opening, None, 0.02, 5.0)
 
     ranked = cand.sorted_by_score()
     width = reference_required_opening(net_points, ranked, DEFAULT_GRIPPER, WIDTH_MARGIN)
@@ -454,6 +457,7 @@ def test_selection_equals_its_definition_with_the_previous_implementation(detect
     chosen = survivors[~hits][:top_k]
     expected = ranked[chosen].transformed(*to_input)
     assert len(got) == top_k
+    np.testing.assert_array_equal(cand.score[picked], got.score)  # the indices it returns are `cand`'s
     for key in ("position", "rotation", "score"):
         np.testing.assert_array_equal(getattr(got, key), getattr(expected, key))
     want_width = (

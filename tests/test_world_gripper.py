@@ -213,26 +213,31 @@ def test_clear_environment_gives_the_service_the_table_and_the_trays_walls_as_ke
     assert protocol_params(hidden)["complete_hidden"] is True
     # The guess needs the camera: with --no-camera-position the flag is neither asked nor recorded.
     assert "complete_hidden" not in protocol_params(argparse.Namespace(**{**vars(hidden), "camera_position": False}))
-    # --no-outline-check asks as protocol 6 did, --no-camera-position (the outlines off too) as protocol 5 did,
-    # and --no-antipodal-check too as protocol 3 did: each records exactly what that protocol's folders hold, so
-    # they still resume.
+    # Each filter flag is recorded on or off (--no-camera-position turns the outlines off too, and
+    # --no-antipodal-check both), so a folder run with one is not resumed without it.
     no_outlines = argparse.Namespace(clear_environment=True, clearance=None, outline_check=False)
     assert protocol_params(no_outlines) == {
-        "protocol": 6,
+        "protocol": PROTOCOL,
         "clear_environment": True,
         "clearance": CLEARANCE,
         "antipodal_check": True,
         "camera_position": True,
+        "outline_check": False,
     }
     no_camera = argparse.Namespace(clear_environment=True, clearance=None, antipodal_check=True, camera_position=False)
     assert protocol_params(no_camera) == {
-        "protocol": 5,
+        "protocol": PROTOCOL,
         "clear_environment": True,
         "clearance": CLEARANCE,
         "antipodal_check": True,
+        "camera_position": False,
+        "outline_check": False,
     }
     assert protocol_params(argparse.Namespace(**{**vars(no_camera), "antipodal_check": False})) == {
-        "protocol": 3,
+        "protocol": PROTOCOL,
         "clear_environment": True,
         "clearance": CLEARANCE,
+        "antipodal_check": False,
+        "camera_position": False,
+        "outline_check": False,
     }

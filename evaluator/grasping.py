@@ -54,8 +54,8 @@ CLEARANCE = 0.006
 # position goes with each cloud, so the service also drops grasps whose fingers sweep the space just behind a
 # seen surface (--camera-position, on by default; --no-camera-position asks as protocol 5 did). 7: the antipodal
 # test also judges a finger sliding on a seen face by that face's outline (--outline-check, on by default;
-# --no-outline-check asks as protocol 6 did). 8: the service's backoff for flat objects moves grasps back in finer
-# steps, the nearest first (model.detector.BACKOFF_STEPS); every flag is recorded on or off since.
+# --no-outline-check asks as protocol 6 did). 8: the service backs flat objects' grasps off by 5 mm
+# first, then 1, 2 and 3 cm (model.detector.BACKOFF_STEPS); every flag is recorded on or off since.
 PROTOCOL = 8
 # m: --clear-environment's keep-out boxes are a tray's walls grown by this, so every point seen on a wall
 # (depth quantisation puts some 0.7 mm off its face) lies in one

@@ -14,8 +14,8 @@ then select, as VGN does):
    are dropped; greedy NMS; with collision_check those whose open gripper contains a point of
    the whole posted cloud (also outside the workspace) are dropped, and with `keep_out` boxes
    those whose open fingers hold a posted point inside one; when no candidate
-   passes the collision check, the candidates moved back along their approach by 2.5 mm, then 5 mm
-   and so on to 3 cm are tried, the nearest first (`_backed_off`, Detection.backed_off); with
+   passes the collision check, the candidates moved back along their approach by 5 mm, then 1, 2
+   and 3 cm are tried, the nearest first (`_backed_off`, Detection.backed_off); with
    camera_position, those whose fingers sweep through space just behind a surface the camera saw,
    where a hidden neighbour may be (model.occlusion), and
    with antipodal_check those whose fingers would land on a surface leaning beyond the friction cone (with
@@ -59,9 +59,12 @@ MAX_SEARCH = 4096
 # pass per cloud (bench/bench_service.py, batch against single requests).
 NETWORK_CHUNK = 1
 # With collision_check, when no candidate is free: moved back along their approach by these (m), one after the
-# other, keeping those that still hold this many of the network's points between the fingers (_backed_off). Fine
-# steps near the table: a 6 mm domino lying flat is held only by fingertips that reach below its top.
-BACKOFF_STEPS = (0.0025, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03)
+# other, keeping those that still hold this many of the network's points between the fingers (_backed_off). The
+# 5 mm step first: a 6 mm domino lying flat is held only by fingertips that reach below its top. Each step may
+# test a third of one more collision budget, as each of the three did before it: with a quarter, steps that
+# find nothing within their share left flat objects with no grasp at all.
+BACKOFF_STEPS = (0.005, 0.01, 0.02, 0.03)
+BACKOFF_STEP_BUDGET = 1 / 3
 # With complete_hidden, at most this many grasps per cloud are judged by its test (about 11 ms each,
 # bench/bench_filters.py); the search ends there, so a request whose candidates it keeps refusing stays bounded.
 MAX_HIDDEN_TESTS = 512
@@ -489,14 +492,14 @@ class Detector:
     def _backed_off(self, cand: Grasps, net_points: np.ndarray, to_input, cloud, fixtures, top_k, *options, **tests):
         """When no candidate's open hand is clear of the cloud: (grasps, seconds, the farthest they were moved).
         The MAX_SEARCH best candidates, moved back along their approach by each of BACKOFF_STEPS in turn, through
-        the same selection (the steps share one more collision budget) with those that no longer hold
-        MIN_HELD_POINTS of the network's points between the fingers dropped first; each step's grasps follow the
-        nearer steps', apart from them as NMS keeps grasps, until top_k. A flat object on the table is the case:
-        the network centres the hand on it, where the fingertips would dip into the table, and a hand raised
-        farther than the table needs holds less of the object's side, or, on a thin one, none."""
+        the same selection (each step with BACKOFF_STEP_BUDGET of one more collision budget) with those that no
+        longer hold MIN_HELD_POINTS of the network's points between the fingers dropped first; each step's grasps
+        follow the nearer steps', apart from them as NMS keeps grasps, until top_k. A flat object on the table is
+        the case: the network centres the hand on it, where the fingertips would dip into the table, and a hand
+        raised farther than the table needs holds less of the object's side, or, on a thin one, none."""
         max_opening, budget, *nms = options
         ranked = cand[best_first(cand.score, MAX_SEARCH)[0][:MAX_SEARCH]]
-        share = None if budget is None else budget // len(BACKOFF_STEPS)
+        share = None if budget is None else int(budget * BACKOFF_STEP_BUDGET)
         left = np.arange(len(ranked))  # the candidates no nearer step returned
         apart = GreedyNMS(*nms)
         found: list[Grasps] = []

@@ -285,7 +285,7 @@ def test_a_flat_object_gets_grasps_backed_off_from_the_table_with_a_warning(http
 def test_backed_off_grasps_are_raised_only_as_far_as_the_table_needs_and_fill_top_k(http):
     """At the evaluator's 2 mm margin the plate's grasps come from several steps, the nearest first: all 10 asked
     for, none near another as NMS keeps them, each free of the cloud, and every hand's fingers reaching below the
-    plate's top (raised 1 cm, as the first steps were, a fingertip cleared a 6 mm domino's top)."""
+    plate's top (raised 1 cm, as the first step was, a fingertip cleared a 6 mm domino's top)."""
     from model.detector import BACKOFF_STEPS
     from model.geometry import SAME_GRASP_ANGLE_DEG, SAME_GRASP_DISTANCE, within_pose_threshold
 

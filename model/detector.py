@@ -15,9 +15,9 @@ then select, as VGN does):
    the whole posted cloud (also outside the workspace) are dropped, and with `keep_out` boxes
    those whose open fingers hold a posted point inside one; when no candidate
    passes the collision check, the candidates moved back along their approach by 5 mm, then 1, 2
-   and 3 cm are tried, the nearest first (`_backed_off`, Detection.backed_off); with
-   camera_position, those whose fingers sweep through space just behind a surface the camera saw,
-   where a hidden neighbour may be (model.occlusion), and
+   and 3 cm are tried (`_backed_off`, Detection.backed_off); with camera_position, those whose
+   fingers sweep through space just behind a surface the camera saw, where a hidden neighbour may be
+   (model.occlusion), and
    with antipodal_check those whose fingers would land on a surface leaning beyond the friction cone (with
    outline_check also judged on the outlines of seen faces; model.contact_normals), and
    with complete_hidden also those whose hand holds the guessed unseen side of what it grasps (model.completion);
@@ -61,8 +61,8 @@ NETWORK_CHUNK = 1
 # With collision_check, when no candidate is free: moved back along their approach by these (m), one after the
 # other, keeping those that still hold this many of the network's points between the fingers (_backed_off). The
 # 5 mm step first: a 6 mm domino lying flat is held only by fingertips that reach below its top. Each step may
-# test a third of one more collision budget, as each of the three did before it: with a quarter, steps that
-# find nothing within their share left flat objects with no grasp at all.
+# test a third of one more collision budget, as each of the three did before it: with a share per step of four,
+# steps that found nothing within it left flat objects with no grasp at all.
 BACKOFF_STEPS = (0.005, 0.01, 0.02, 0.03)
 BACKOFF_STEP_BUDGET = 1 / 3
 # With complete_hidden, at most this many grasps per cloud are judged by its test (about 11 ms each,
@@ -105,7 +105,7 @@ class Detection:
     points_in_workspace: int
     points_used: int  # given to the network (resampled to its input size); 0 when the workspace held too few
     timings: dict = field(default_factory=dict)  # preprocess_s, network_s, decode_nms_s, collision_s
-    backed_off: float = 0.0  # m the farthest grasp was moved back along its approach (Detector._backed_off); 0: none
+    backed_off: float = 0.0  # m the grasps were moved back along their approach (Detector._backed_off); 0: not
 
 
 def check_box(box, what: str, field: str) -> None:
@@ -465,7 +465,7 @@ class Detector:
                         hidden = HiddenSides(objects[i], camera_position, unseen[0], up)
                 pads = PadCheck(objects[i], outlines=outline_check) if antipodal_check else None
                 tests = {"margin": collision_margin, "unseen": unseen, "pads": pads, "hidden": hidden}
-                grasps[i], seconds, _ = self._select(*selection, **tests)
+                grasps[i], seconds = self._select(*selection, **tests)
                 collision_s += seconds
                 if collision_check and len(grasps[i]) == 0:
                     grasps[i], seconds, backed_off[i] = self._backed_off(*selection, **tests)
@@ -490,30 +490,26 @@ class Detector:
         ]
 
     def _backed_off(self, cand: Grasps, net_points: np.ndarray, to_input, cloud, fixtures, top_k, *options, **tests):
-        """When no candidate's open hand is clear of the cloud: (grasps, seconds, the farthest they were moved).
+        """When no candidate's open hand is clear of the cloud: (grasps, seconds, the distance they were moved).
         The MAX_SEARCH best candidates, moved back along their approach by each of BACKOFF_STEPS in turn, through
         the same selection (each step with BACKOFF_STEP_BUDGET of one more collision budget) with those that no
-        longer hold MIN_HELD_POINTS of the network's points between the fingers dropped first; each step's grasps
-        follow the nearer steps', apart from them as NMS keeps grasps, until top_k. A flat object on the table is
-        the case: the network centres the hand on it, where the fingertips would dip into the table, and a hand
-        raised farther than the table needs holds less of the object's side, or, on a thin one, none."""
+        longer hold MIN_HELD_POINTS of the network's points between the fingers dropped first; the first step that
+        gives any. A flat object on the table is the case: the network centres the hand on it, where the
+        fingertips would dip into the table, and a hand raised farther than the table needs holds less of the
+        object's side, or, on a thin one, none."""
         max_opening, budget, *nms = options
         ranked = cand[best_first(cand.score, MAX_SEARCH)[0][:MAX_SEARCH]]
         share = None if budget is None else int(budget * BACKOFF_STEP_BUDGET)
-        left = np.arange(len(ranked))  # the candidates no nearer step returned
-        apart = GreedyNMS(*nms)
-        found: list[Grasps] = []
-        seconds, distance = 0.0, 0.0
+        seconds = 0.0
         for back in BACKOFF_STEPS:
-            moved = ranked[left]
-            moved.position -= back * moved.approach
-            kept, t, picked = self._select(
+            moved = Grasps(ranked.position - back * ranked.approach, ranked.rotation, ranked.width, ranked.score)
+            kept, t = self._select(
                 moved,
                 net_points,
                 to_input,
                 cloud,
                 fixtures,
-                top_k - sum(map(len, found)),
+                top_k,
                 max_opening,
                 share,
                 *nms,
@@ -521,14 +517,9 @@ class Detector:
                 **tests,  # margin, unseen, pads, hidden: as _select takes them
             )
             seconds += t
-            left = np.delete(left, picked)
-            kept = kept[apart.keep(kept.position, kept.rotation)]
             if len(kept):
-                found.append(kept)
-                distance = back
-            if sum(map(len, found)) >= top_k:
-                break
-        return Grasps.concatenate(found), seconds, distance
+                return kept, seconds, back
+        return Grasps.empty(), seconds, 0.0
 
     def _select(
         self,
@@ -547,9 +538,9 @@ class Detector:
         unseen: tuple[OcclusionMap, float] | None = None,
         pads: PadCheck | None = None,
         hidden: HiddenSides | None = None,
-    ) -> tuple[Grasps, float, np.ndarray]:
+    ) -> tuple[Grasps, float]:
         """The first top_k candidates, best first, that pass the filters and survive NMS, in the
-        input frame with their widths; the seconds spent on collision tests; and their indices in `cand`.
+        input frame with their widths; and the seconds spent on collision tests.
 
         Order: max_opening, and min_held (at least that many of `net_points` between the fingers at full opening),
         drop candidates before NMS (a grasp too wide for the hand, or holding nothing, suppresses
@@ -565,23 +556,19 @@ class Detector:
         """
         # Whole arrays first: a reduction per row costs ~1.5 ms for 38,400 candidates, and is only
         # needed to find the bad ones.
-        source = np.arange(len(cand))
         if not all(np.isfinite(a).all() for a in (cand.position, cand.rotation, cand.score)):
             finite = (
                 np.isfinite(cand.position).all(1) & np.isfinite(cand.rotation).all((1, 2)) & np.isfinite(cand.score)
             )
             log.warning("dropped %d non-finite grasp candidates from the network", int((~finite).sum()))
-            source = np.flatnonzero(finite)  # the indices returned are `cand`'s, not the finite ones'
-            cand = cand[source]
+            cand = cand[np.flatnonzero(finite)]
         tests = [c for c in (cloud, fixtures) if c is not None]
         per_grasp = [t for t in (unseen, pads, hidden) if t is not None]  # tests whose cost is per grasp, not per point
         if max_opening is None and not tests and not per_grasp and not min_held:
-            picked = nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)
-            kept = cand[picked]
+            kept = cand[nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)]
             kept.width = required_opening(net_points, kept, self.gripper, WIDTH_MARGIN)
-            return kept.transformed(*to_input), 0.0, source[picked]
-        order = best_first(cand.score, MAX_SEARCH)[0][:MAX_SEARCH]  # a partial sort: as sorted_by_score
-        ranked = cand[order]
+            return kept.transformed(*to_input), 0.0
+        ranked = cand[best_first(cand.score, MAX_SEARCH)[0][:MAX_SEARCH]]  # a partial sort: as sorted_by_score
         width = np.full(len(ranked), np.nan)
         # Grasps that may be tested: each costs one test per point tested against.
         n_tested = sum(map(len, tests))
@@ -644,4 +631,4 @@ class Detector:
         out.width = (
             width[kept] if max_opening is not None else required_opening(net_points, out, self.gripper, WIDTH_MARGIN)
         )
-        return out.transformed(*to_input), collision_s, source[order[kept]]
+        return out.transformed(*to_input), collision_s

@@ -174,8 +174,7 @@ def backed_off_warning(distance: float) -> list[dict]:
         {
             "code": "backed_off",
             "message": f"no candidate's open hand was clear of the cloud: these grasps were moved back "
-            f"along their approach, the nearest first, by up to {distance * 1000:.1f} mm, and hold the object less "
-            "deep between the fingers",
+            f"{distance * 1000:.0f} mm along their approach, and hold the object less deep between the fingers",
         }
     ]
 

@@ -263,8 +263,8 @@ class CloudWarning(BaseModel):
         "points, most likely the table) is more than 30° from perpendicular to `up`, e.g. a camera-frame cloud "
         "posted without `up`. up_reversed: the points off that plane lie below it along `up`. backed_off: with "
         "collision_check no candidate was free, so the grasps are candidates moved back along their approach "
-        "(by 5 mm, then 1, 2 and 3 cm, the nearest first) that still hold points between the fingers: "
-        "a flat object on a table, which the object then sits less deep in."
+        "(by 5 mm, 1, 2 or 3 cm, the first that gives any) that still hold points between the fingers: a flat object "
+        "on a table, which the object then sits less deep in."
     )
     message: str = Field(description="What was seen and what to change.")
 

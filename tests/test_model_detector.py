@@ -3,7 +3,14 @@
 import numpy as np
 import pytest
 import torch
-from conftest import card_scene, lying_cylinder_scene, standing_cylinder_scene, thin_rod_scene
+from conftest import (
+    PLATE_THICKNESS,
+    card_scene,
+    lying_cylinder_scene,
+    plate_scene,
+    standing_cylinder_scene,
+    thin_rod_scene,
+)
 
 from model.checkpoint import WEIGHTS, load_checkpoint, save_checkpoint
 from model.completion import HiddenSides
@@ -364,16 +371,13 @@ def test_non_finite_candidates_are_dropped_before_selection(detector, field, cap
     getattr(broken, field)[bad] = np.inf if field == "score" else np.nan
     frame = (np.eye(3), np.zeros(3))
     for cloud, max_opening in ((None, None), (net_points, 0.06)):
-        got, _, picked = detector._select(broken, net_points, frame, cloud, None, 20, max_opening, None, 0.02, 30.0)
-        expected, _, _ = detector._select(
+        got, _ = detector._select(broken, net_points, frame, cloud, None, 20, max_opening, None, 0.02, 30.0)
+        expected, _ = detector._select(
             cand[np.setdiff1d(np.arange(n), bad)], net_points, frame, cloud, None, 20, max_opening, None, 0.02, 30.0
         )
         assert len(got) == len(expected) > 0
         for key in ("position", "rotation", "width", "score"):
             np.testing.assert_array_equal(getattr(got, key), getattr(expected, key))
-        # The indices it returns are the broken set's own: none of the bad ones, and the same grasps.
-        assert not set(picked.tolist()) & set(bad)
-        np.testing.assert_array_equal(broken.score[picked], got.score)
     assert "dropped 3 non-finite grasp candidates" in caplog.text
 
 
@@ -445,7 +449,7 @@ def test_selection_equals_its_definition_with_the_previous_implementation(detect
     to_input = (rotation_to_z([0.2, 0.1, 1.0]).T, np.array([0.3, -0.2, 0.1]))
     cloud_in = scene @ to_input[0].T + to_input[1]  # the posted cloud, in the input frame
     top_k = 30
-    got, _, picked = detector._select(cand, net_points, to_input, cloud_in, None, top_k, max_opening, None, 0.02, 5.0)
+    got, _ = detector._select(cand, net_points, to_input, cloud_in, None, top_k, max_opening, None, 0.02, 5.0)
 
     ranked = cand.sorted_by_score()
     width = reference_required_opening(net_points, ranked, DEFAULT_GRIPPER, WIDTH_MARGIN)
@@ -457,7 +461,6 @@ def test_selection_equals_its_definition_with_the_previous_implementation(detect
     chosen = survivors[~hits][:top_k]
     expected = ranked[chosen].transformed(*to_input)
     assert len(got) == top_k
-    np.testing.assert_array_equal(cand.score[picked], got.score)  # the indices it returns are `cand`'s
     for key in ("position", "rotation", "score"):
         np.testing.assert_array_equal(getattr(got, key), getattr(expected, key))
     want_width = (
@@ -510,3 +513,23 @@ def test_detector_on_cuda_gives_the_cpu_grasps():
         a, b = (d.detect(pts, **options).grasps for d in (on_cpu, on_gpu))
         np.testing.assert_allclose(a.score[:5], b.score[:5], atol=1e-4)
         np.testing.assert_allclose(a.position[:5], b.position[:5], atol=1e-3)
+
+
+def test_a_hand_dipping_into_the_table_is_raised_only_as_far_as_the_nearest_step_that_frees_it(detector):
+    """A top-down grasp across the 4.5 mm plate whose fingertips dip 3 mm into the table beside it: the first
+    step (5 mm) frees it, so its fingers close on the plate's sides. Raised 1 cm, the first step before protocol
+    8, the fingertips would stop 7 mm up, above the plate's top (on the held-out set, above a domino's)."""
+    from model.detector import BACKOFF_STEPS
+
+    scene = plate_scene().astype(np.float64)
+    approach, closing = np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0])
+    rotation = np.stack([approach, closing, np.cross(approach, closing)], axis=1)
+    tip_depth = 0.003
+    centre = np.array([0.0, 0.0, DEFAULT_GRIPPER.finger_depth / 2 - tip_depth])
+    cand = Grasps(centre[None], rotation[None], DEFAULT_GRIPPER.max_opening, 1.0)
+    identity = (np.eye(3), np.zeros(3))
+    assert gripper_collides(scene, cand).all(), "where it stands, the fingertips are in the table"
+    kept, _, back = detector._backed_off(cand, scene, identity, scene, None, 1, None, None, 0.02, 5.0, margin=0.0)
+    assert len(kept) == 1 and back == BACKOFF_STEPS[0]
+    tips = kept.position[0, 2] - DEFAULT_GRIPPER.finger_depth / 2  # the hand points straight down
+    assert 0 < tips < PLATE_THICKNESS, "the fingertips reach below the plate's top, clear of the table"

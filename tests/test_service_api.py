@@ -11,16 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import (
-    PLATE_THICKNESS,
-    REPO,
-    SEEN_FROM,
-    box_scene,
-    card_scene,
-    lying_cylinder_scene,
-    plate_scene,
-    seen_faces,
-)
+from conftest import REPO, SEEN_FROM, box_scene, card_scene, lying_cylinder_scene, plate_scene, seen_faces
 
 from model.contact_normals import PadCheck
 from model.geometry import Grasps, quaternion_to_matrix
@@ -280,34 +271,6 @@ def test_a_flat_object_gets_grasps_backed_off_from_the_table_with_a_warning(http
     assert (closing_region_mask(scene[scene[:, 2] > 0.002], g, DEFAULT_GRIPPER).sum(1) >= 10).all()
     # Without the collision check the candidates come back as they are, with no warning.
     assert detect(http, scene, top_k=10, **box)["warnings"] == []
-
-
-def test_backed_off_grasps_are_raised_only_as_far_as_the_table_needs_and_fill_top_k(http):
-    """At the evaluator's 2 mm margin the plate's grasps come from several steps, the nearest first: all 10 asked
-    for, none near another as NMS keeps them, each free of the cloud, and every hand's fingers reaching below the
-    plate's top (raised 1 cm, as the first step was, a fingertip cleared a 6 mm domino's top)."""
-    from model.detector import BACKOFF_STEPS
-    from model.geometry import SAME_GRASP_ANGLE_DEG, SAME_GRASP_DISTANCE, within_pose_threshold
-
-    scene = plate_scene()
-    box = {"workspace_min": [-0.25, -0.25, 0.002], "workspace_max": [0.25, 0.25, 0.3]}
-    result = detect(http, scene, top_k=10, collision_check=True, collision_margin=0.002, **box)
-    (warning,) = result["warnings"]
-    farthest = float(re.search(r"by up to ([0-9.]+) mm", warning["message"]).group(1)) / 1000
-    assert farthest in BACKOFF_STEPS and farthest > BACKOFF_STEPS[0], "the plate needs more than one step"
-    g = as_grasps(result)
-    assert len(g) == 10 and not gripper_collides(scene, g, DEFAULT_GRIPPER, margin=0.002).any()
-    near = within_pose_threshold(
-        g.position, g.rotation, g.position, g.rotation, SAME_GRASP_DISTANCE, np.deg2rad(SAME_GRASP_ANGLE_DEG)
-    )
-    assert (near == np.eye(len(g), dtype=bool)).all(), "grasps of two steps must be apart as NMS keeps them"
-    lowest = [
-        min((p + np.stack(np.meshgrid(*zip(lo, hi))).reshape(3, -1).T @ r.T)[:, 2].min() for lo, hi in boxes)
-        for p, r, boxes in (
-            (p, r, DEFAULT_GRIPPER.boxes(w).values()) for p, r, w in zip(g.position, g.rotation, g.width)
-        )
-    ]
-    assert max(lowest) < PLATE_THICKNESS, "a finger raised above the plate's top would close on nothing"
 
 
 def test_max_opening_limits_widths(http):

@@ -11,7 +11,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, SEEN_FROM, box_scene, card_scene, lying_cylinder_scene, plate_scene, seen_faces
+from conftest import (
+    PLATE_THICKNESS,
+    REPO,
+    SEEN_FROM,
+    box_scene,
+    card_scene,
+    lying_cylinder_scene,
+    plate_scene,
+    seen_faces,
+)
 
 from model.contact_normals import PadCheck
 from model.geometry import Grasps, quaternion_to_matrix
@@ -262,13 +271,18 @@ def test_outline_check_drops_exactly_the_grasps_whose_pads_meet_a_seen_faces_out
 
 
 def test_a_flat_object_gets_grasps_backed_off_from_the_table_with_a_warning(http):
+    """At the evaluator's 2 mm margin: the plate's table is sampled 7.7 mm apart, so with none a finger can pass
+    between its points into the table (at 5 mm back, one did)."""
     scene = plate_scene()
     box = {"workspace_min": [-0.25, -0.25, 0.002], "workspace_max": [0.25, 0.25, 0.3]}
-    result = detect(http, scene, top_k=10, collision_check=True, **box)
+    result = detect(http, scene, top_k=10, collision_check=True, collision_margin=0.002, **box)
     assert [w["code"] for w in result["warnings"]] == ["backed_off"]
     g = as_grasps(result)
-    assert len(g) == 10 and not gripper_collides(scene, g, DEFAULT_GRIPPER).any()
+    assert len(g) > 0 and not gripper_collides(scene, g, DEFAULT_GRIPPER, margin=0.002).any()
     assert (closing_region_mask(scene[scene[:, 2] > 0.002], g, DEFAULT_GRIPPER).sum(1) >= 10).all()
+    corners = [np.stack(np.meshgrid(*zip(lo, hi))).reshape(3, -1).T for lo, hi in DEFAULT_GRIPPER.boxes().values()]
+    lowest = min((p + c @ r.T)[:, 2].min() for p, r in zip(g.position, g.rotation) for c in corners)
+    assert 0 < lowest < PLATE_THICKNESS, "the fingers reach below the plate's top and stay above the table"
     # Without the collision check the candidates come back as they are, with no warning.
     assert detect(http, scene, top_k=10, **box)["warnings"] == []
 

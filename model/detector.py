@@ -61,8 +61,8 @@ NETWORK_CHUNK = 1
 # With collision_check, when no candidate is free: moved back along their approach by these (m), one after the
 # other, keeping those that still hold this many of the network's points between the fingers (_backed_off). The
 # 5 mm step first: a 6 mm domino lying flat is held only by fingertips that reach below its top. Each step may
-# test a third of one more collision budget, as each of the three did before it: with a share per step of four,
-# steps that found nothing within it left flat objects with no grasp at all.
+# test a third of one more collision budget, as each of the three did before it: with a seventh each (2.5 mm
+# steps), steps that found nothing within their share left flat objects with no grasp at all.
 BACKOFF_STEPS = (0.005, 0.01, 0.02, 0.03)
 BACKOFF_STEP_BUDGET = 1 / 3
 # With complete_hidden, at most this many grasps per cloud are judged by its test (about 11 ms each,

@@ -235,6 +235,16 @@ class CloudIndex:
         return out
 
 
+def hand_corners(grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER) -> np.ndarray:
+    """(M, 24, 3) world corners of the open hand's boxes (the lowest says how near the table it reaches)."""
+    corners = []
+    for lo, hi in gripper.boxes().values():
+        for mask in np.ndindex(2, 2, 2):
+            corners.append(np.where(np.array(mask, dtype=bool), hi, lo))
+    local = np.array(corners)  # (24, 3)
+    return local @ grasps.rotation.transpose(0, 2, 1) + grasps.position[:, None, :]
+
+
 def body_reach(gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = None, margin: float = 0.0) -> float:
     """A distance per axis from a grasp's position beyond which no point can touch its body: the
     `reach` for CloudIndex's `region`."""

@@ -24,7 +24,7 @@ from conftest import (
 
 from model.contact_normals import PadCheck
 from model.geometry import Grasps, quaternion_to_matrix
-from model.gripper import DEFAULT_GRIPPER, closing_region_mask, gripper_collides
+from model.gripper import DEFAULT_GRIPPER, closing_region_mask, gripper_collides, hand_corners
 from model.occlusion import OcclusionMap
 
 CLOUD = box_scene(2048, seed=0)
@@ -280,8 +280,7 @@ def test_a_flat_object_gets_grasps_backed_off_from_the_table_with_a_warning(http
     g = as_grasps(result)
     assert len(g) > 0 and not gripper_collides(scene, g, DEFAULT_GRIPPER, margin=0.002).any()
     assert (closing_region_mask(scene[scene[:, 2] > 0.002], g, DEFAULT_GRIPPER).sum(1) >= 10).all()
-    corners = [np.stack(np.meshgrid(*zip(lo, hi))).reshape(3, -1).T for lo, hi in DEFAULT_GRIPPER.boxes().values()]
-    lowest = min((p + c @ r.T)[:, 2].min() for p, r in zip(g.position, g.rotation) for c in corners)
+    lowest = hand_corners(g)[:, :, 2].min()
     assert 0 < lowest < PLATE_THICKNESS, "the fingers reach below the plate's top and stay above the table"
     # Without the collision check the candidates come back as they are, with no warning.
     assert detect(http, scene, top_k=10, **box)["warnings"] == []

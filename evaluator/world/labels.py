@@ -60,6 +60,7 @@ from model.gripper import (
     GripperSpec,
     grasp_frame_coordinates,
     gripper_collides,
+    hand_corners,
     in_closing_region,
 )
 
@@ -167,16 +168,6 @@ def _perpendicular_basis(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(v, e1)
 
 
-def _hand_corners(grasps: Grasps, gripper: GripperSpec) -> np.ndarray:
-    """(M, 24, 3) world corners of the open hand's boxes."""
-    corners = []
-    for lo, hi in gripper.boxes().values():
-        for mask in np.ndindex(2, 2, 2):
-            corners.append(np.where(np.array(mask, dtype=bool), hi, lo))
-    local = np.array(corners)  # (24, 3)
-    return local @ grasps.rotation.transpose(0, 2, 1) + grasps.position[:, None, :]
-
-
 def _candidates(
     points, normals, rng, params: LabelParams, gripper: GripperSpec, table_z: float | None, max_tilt_deg: float
 ) -> Grasps:
@@ -210,7 +201,7 @@ def _candidates(
         # half the opening along the closing axis, so this only drops hands that must hit the table.
         # Hands from above may still be pulled back (_pull_back), so only the others are dropped.
         slack = np.abs(g.closing[:, 2]) * gripper.max_opening / 2
-        clear = _hand_corners(g, gripper)[:, :, 2].min(1) + slack > table_z + params.table_clearance
+        clear = hand_corners(g, gripper)[:, :, 2].min(1) + slack > table_z + params.table_clearance
         g = g[np.flatnonzero(clear | (g.approach[:, 2] < -0.1))]
     return g
 
@@ -222,7 +213,7 @@ def _extremes(mask: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _pull_back(g: Grasps, gripper: GripperSpec, table_z: float, clearance: float) -> np.ndarray:
     """Moves hands that dip below the table back along their approach (as GPG pushes a hand only
     as deep as it is free); returns which hands are now clear of the table (g is changed)."""
-    deficit = table_z + clearance - _hand_corners(g, gripper)[:, :, 2].min(1)
+    deficit = table_z + clearance - hand_corners(g, gripper)[:, :, 2].min(1)
     az = g.approach[:, 2]
     movable = az < -0.1  # approaching from above: backing off raises the hand
     delta = np.where((deficit > 0) & movable, deficit / np.maximum(-az, 1e-9), 0.0)
@@ -254,7 +245,7 @@ def _collision_free(
         back = Grasps(g.position[idx] - s * g.approach[idx], g.rotation[idx], g.width[idx], 0.0)
         free = ~gripper_collides(points, back, gripper, margin=params.collision_margin)
         if table_z is not None:
-            free &= _hand_corners(back, gripper)[:, :, 2].min(1) > table_z + params.table_clearance - 1e-9
+            free &= hand_corners(back, gripper)[:, :, 2].min(1) > table_z + params.table_clearance - 1e-9
         ok[idx] = free
     return ok
 

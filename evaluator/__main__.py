@@ -129,7 +129,7 @@ def _protocol(p):
         action=argparse.BooleanOptionalAction,
         default=True,
         help="give the service keep-out boxes, the table top and the tray's walls, so that it drops grasps "
-        "whose open fingers hold a point of either, which the fingers would close on, "
+        "whose open hand enters either, at the grasp or on its way in, "
         "as a robot that knows its bin would ask; --no-clear-environment leaves that to chance (the protocol "
         "before 2026-12-17)",
     )

@@ -10,8 +10,8 @@ When no grasp keeps that clearance (flat objects), the attempt asks again with t
 the client's own test. Client side, with the same collision test (model.gripper), grasps are
 dropped whose approach points upwards (the hand would come from below the table) or whose straight
 approach from the pre-grasp pose hits the cloud. With --clear-environment (the default), the
-service is also given keep-out boxes, the table top and the tray's walls: no grasp holds a point
-of either between its open fingers.
+service is also given keep-out boxes, the table top and the tray's walls: solids no grasp's open
+hand enters, where it closes or on its way in.
 The sim gripper of the world executes the first feasible grasp in the service's ranking.
 Each attempt also takes a picture for the report (`Attempt.picture`); the task keeps the ones
 the report needs (`save_picture`).
@@ -55,8 +55,10 @@ CLEARANCE = 0.006
 # seen surface (--camera-position, on by default; --no-camera-position asks as protocol 5 did). 7: the antipodal
 # test also judges a finger sliding on a seen face by that face's outline (--outline-check, on by default;
 # --no-outline-check asks as protocol 6 did). 8: the service backs flat objects' grasps off by 5 mm
-# first, then 1, 2 and 3 cm (model.detector.BACKOFF_STEPS); every flag is recorded on or off since.
-PROTOCOL = 8
+# first, then 1, 2 and 3 cm (model.detector.BACKOFF_STEPS); every flag is recorded on or off since. 9: the
+# service takes keep-out boxes as solids that the open hand, at the grasp and on its way in, may not enter (until 8:
+# no posted point in one between the open fingers), so a finger cannot slip between a sparse table's points.
+PROTOCOL = 9
 # m: --clear-environment's keep-out boxes are a tray's walls grown by this, so every point seen on a wall
 # (depth quantisation puts some 0.7 mm off its face) lies in one
 FIXTURE_MARGIN = 0.0015
@@ -187,7 +189,7 @@ def protocol_params(args) -> dict:
     --antipodal-check, --camera-position and --outline-check, each recorded on or off (--complete-hidden only
     when on). A flag left off asks as an earlier protocol did (--no-outline-check as 6, also
     --no-camera-position as 5, also --no-antipodal-check as 3), but folders of earlier protocols do not resume:
-    the service's backoff they were run with is gone (protocol 8)."""
+    the service's keep-out test they were run with is gone (protocol 9)."""
     clearance = CLEARANCE if getattr(args, "clearance", None) is None else float(args.clearance)
     antipodal = bool(getattr(args, "antipodal_check", True))
     camera = bool(getattr(args, "camera_position", True))
@@ -210,7 +212,7 @@ def detect_options(sc, clear_environment: bool, clearance: float = CLEARANCE) ->
     open hand (at least the 2 mm of the client's own approach test, so the service's top_k are grasps that test
     can pass), and a crop above the table top, so the network sees the objects (and a tray's walls). With
     clear_environment, also keep-out boxes, the table top and a tray's walls (grown by FIXTURE_MARGIN): the
-    service drops grasps whose open fingers hold a point in one."""
+    service drops grasps whose open hand, at the grasp or on its way in, enters one."""
     lo, hi = camera.WORKSPACE
     box_min, box_max = [lo[0], lo[1], camera.TABLE_CLEARANCE], hi.tolist()
     options = {

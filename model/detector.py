@@ -13,7 +13,7 @@ then select, as VGN does):
 5. selection (`_select`): candidates best first; with max_opening those needing a wider opening
    are dropped; greedy NMS; with collision_check those whose open gripper contains a point of
    the whole posted cloud (also outside the workspace) are dropped, and with `keep_out` boxes
-   those whose open fingers hold a posted point inside one; when no candidate
+   those whose open hand enters one, at the grasp or on its way in (solids); when no candidate
    passes the collision check, the candidates moved back along their approach by 5 mm, then 1, 2
    and 3 cm are tried (`_backed_off`, Detection.backed_off); with camera_position, those whose
    fingers sweep through space just behind a surface the camera saw, where a hidden neighbour may be
@@ -42,7 +42,16 @@ from .completion import HiddenSides
 from .contact_normals import PadCheck
 from .data import resample_indices
 from .geometry import SAME_GRASP_ANGLE_DEG, SAME_GRASP_DISTANCE, Grasps
-from .gripper import CloudIndex, GripperSpec, body_reach, held_counts, required_opening
+from .gripper import (
+    PRE_GRASP_BACKOFF,
+    CloudIndex,
+    GripperSpec,
+    body_reach,
+    hand_hull,
+    held_counts,
+    hull_enters_boxes,
+    required_opening,
+)
 from .network import GDN
 from .nms import GreedyNMS, best_first, nms_indices
 from .occlusion import MAX_OCCLUSION_DEPTH, OCCLUSION_DEPTH, SURFACE_THICKNESS, OcclusionMap
@@ -317,22 +326,12 @@ class Detector:
         rotation_to_z(up)
         for i, cloud in enumerate(clouds):
             pts = self._check(cloud, i)
-            # Points each grasp is tested against: the whole cloud for collisions, those in a keep-out box for
-            # the closing region.
+            # Points each grasp is tested against: the whole cloud for collisions (keep_out boxes are solids: their
+            # test costs per box, not per point).
             n = len(pts) if collision_check else 0
-            if keep_out:
-                n += int(in_boxes(pts, keep_out).sum())
             if max_collision_tests is not None and n * int(top_k) > max_collision_tests:
-                what = " and ".join(
-                    name
-                    for name, on in (
-                        ("collision_check", collision_check),
-                        ("keep_out", bool(keep_out)),
-                    )
-                    if on
-                )
                 raise DetectorInputError(
-                    f"{what} on {n} points with top_k {top_k} needs {n * int(top_k)} point tests, "
+                    f"collision_check on {n} points with top_k {top_k} needs {n * int(top_k)} point tests, "
                     f"over the limit of "
                     f"{max_collision_tests}; send fewer points or ask for fewer grasps",
                     "top_k",
@@ -369,8 +368,10 @@ class Detector:
             gripper's), contains any point of the cloud, the points outside the workspace included.
         collision_margin: grow the gripper's boxes by this (m) in that test: the clearance the caller wants.
         keep_out: (lower corner, upper corner) boxes of fixtures, such as a bin's walls and the table: drop
-            grasps whose closing region (at that opening) holds a posted point in one, so the fingers never
-            close on a fixture. Independent of the crop (the network may still see them).
+            grasps whose open hand (fingers, palm and the space between the fingers, at that opening), on its
+            straight way in from the pre-grasp pose PRE_GRASP_BACKOFF behind, enters one. The boxes are solids,
+            so a finger cannot pass between a sparse cloud's table points; no margin is added (size the boxes
+            for the clearance wanted). Independent of the crop (the network may still see them).
         camera_position: where the camera that saw the clouds was (input frame). Drop grasps whose open
             fingers, on their straight way in from the pre-grasp pose, pass through space from
             SURFACE_THICKNESS to occlusion_depth (m) behind the first surface seen along a line of sight
@@ -389,7 +390,7 @@ class Detector:
             not end inside an object's unseen far half. At most MAX_HIDDEN_TESTS grasps per cloud are judged by
             it; the search ends there.
         max_collision_tests: a bound on the point-in-gripper tests per cloud (points × grasps
-            checked, by either test); a cloud whose top_k grasps alone would exceed it is refused,
+            checked by collision_check); a cloud whose top_k grasps alone would exceed it is refused,
             and the search for free grasps stops when it is spent.
         Up to top_k grasps come back: exactly top_k whenever that many pass the filters among the
         MAX_SEARCH best candidates (and within max_collision_tests). Bad input raises
@@ -416,15 +417,10 @@ class Detector:
         top_k = int(top_k)
         rot = rotation_to_z(up)
         checked = [np.asarray(cloud) for cloud in clouds]
-        tested = collision_check or bool(keep_out)
-        collision_budget = max_collision_tests if tested else None
+        collision_budget = max_collision_tests if collision_check else None
         t0 = time.perf_counter()
         cropped = checked if workspace is None else [pts[in_box(pts, workspace)] for pts in checked]
-        fixtures = [None] * len(checked)  # points the fingers may not close on, where the caller said so
-        if keep_out:
-            for i, pts in enumerate(checked):
-                inside = in_boxes(pts, keep_out)
-                fixtures[i] = pts[inside] if inside.any() else None
+        fixtures = [tuple(map(np.asarray, box)) for box in keep_out] or None  # solids the hand may not enter
         objects = cropped  # what the fingers may land on: the antipodal test's points
         antipodal_check = antipodal_check or outline_check
         if keep_out and (antipodal_check or complete_hidden):  # the table and walls are no object to mirror
@@ -456,7 +452,7 @@ class Detector:
                 # Back to the input frame: x_in = rotᵀ (x_model + centre).
                 to_input = (rot.T, rot.T @ centres[i])
                 cloud = checked[i] if collision_check else None
-                selection = (cand, prepared[i], to_input, cloud, fixtures[i], top_k, max_opening, collision_budget)
+                selection = (cand, prepared[i], to_input, cloud, fixtures, top_k, max_opening, collision_budget)
                 selection += (nms_distance, nms_angle_deg)
                 unseen = hidden = None  # the whole posted cloud occludes, the points outside the workspace too
                 if camera_position is not None:
@@ -545,8 +541,8 @@ class Detector:
         Order: max_opening, and min_held (at least that many of `net_points` between the fingers at full opening),
         drop candidates before NMS (a grasp too wide for the hand, or holding nothing, suppresses
         nothing); NMS; then the tests on the survivors: collision (`cloud` is the whole posted
-        cloud, or None for no test), closing region (`fixtures`: the points in the
-        keep-out boxes, or None for no test), unseen space (`unseen`: the occlusion map and depth,
+        cloud, or None for no test), fixtures (`fixtures`: the keep-out boxes the open hand, on its way
+        in, may not enter, or None for no test), unseen space (`unseen`: the occlusion map and depth,
         or None for no test), the antipodal test (`pads`, or None) and the guessed unseen side (`hidden`,
         or None). Greedy NMS fed in score order
         keeps exactly what full NMS keeps, so the candidates go through the filters a block at a
@@ -562,8 +558,8 @@ class Detector:
             )
             log.warning("dropped %d non-finite grasp candidates from the network", int((~finite).sum()))
             cand = cand[np.flatnonzero(finite)]
-        tests = [c for c in (cloud, fixtures) if c is not None]
-        per_grasp = [t for t in (unseen, pads, hidden) if t is not None]  # tests whose cost is per grasp, not per point
+        tests = [] if cloud is None else [cloud]  # tests whose cost is per point
+        per_grasp = [t for t in (fixtures, unseen, pads, hidden) if t is not None]  # per grasp, not per point
         if max_opening is None and not tests and not per_grasp and not min_held:
             kept = cand[nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)]
             kept.width = required_opening(net_points, kept, self.gripper, WIDTH_MARGIN)
@@ -604,12 +600,12 @@ class Detector:
                 region = (in_input.position.min(0), in_input.position.max(0))
                 reach = body_reach(self.gripper, opening, margin)
                 body = None if cloud is None else CloudIndex(cloud, region, reach)
-                between = None if fixtures is None else CloudIndex(fixtures, region, reach)
+                hull = hand_hull(self.gripper, opening, PRE_GRASP_BACKOFF)
             hits = np.zeros(len(todo), dtype=bool)
             if body is not None:
                 hits |= body.collides(in_input[todo], self.gripper, opening=opening, margin=margin)
-            if between is not None:
-                hits |= between.held(in_input[todo], self.gripper, opening=opening)
+            if fixtures is not None:
+                hits |= hull_enters_boxes(in_input[todo], fixtures, *hull)
             if unseen is not None:
                 hits |= unseen[0].swept_unseen(in_input[todo], unseen[1], self.gripper, opening)
             if pads is not None:

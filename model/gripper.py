@@ -134,21 +134,13 @@ def _body_cells(gripper: GripperSpec, opening: float | None, margin: float):
     return boxes, _cell_spheres(boxes)
 
 
-@functools.lru_cache(maxsize=64)
-def _closing_cells(gripper: GripperSpec, opening: float | None):
-    """As _body_cells, for the closing region alone."""
-    boxes = [gripper.closing_box(opening)]
-    return boxes, _cell_spheres(boxes)
-
-
 def _world(grasps: Grasps, local: np.ndarray) -> np.ndarray:
     """(M·C, 3): grasp-frame points `local` (C, 3) in the world frame, grasp-major."""
     return (grasps.position[:, None, :] + np.einsum("mij,cj->mci", grasps.rotation, local)).reshape(-1, 3)
 
 
 class CloudIndex:
-    """A cloud prepared for collision tests of many grasps (`collides`; `held`, for the closing region
-    alone), built once per cloud.
+    """A cloud prepared for collision tests of many grasps (`collides`), built once per cloud.
 
     A k-d tree over the points: each box of the gripper is cut into cells of at most SPHERE_CELL;
     a point within the sphere inside a cell is a hit and no point within the spheres around the
@@ -208,10 +200,6 @@ class CloudIndex:
         """(M,) bool: as gripper_collides(the points, grasps, gripper, opening, margin)."""
         return self._in_boxes(grasps, _body_cells(gripper, opening, margin))
 
-    def held(self, grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = None) -> np.ndarray:
-        """(M,) bool: some point lies in the grasp's closing region, as closing_region_mask(...).any(1)."""
-        return self._in_boxes(grasps, _closing_cells(gripper, opening))
-
     def _in_boxes(self, grasps: Grasps, cells) -> np.ndarray:
         """(M,) bool: some point lies in one of the boxes of `cells` (_body_cells' form) in the grasp's frame."""
         boxes, (centres, outer, inner) = cells
@@ -243,6 +231,40 @@ def hand_corners(grasps: Grasps, gripper: GripperSpec = DEFAULT_GRIPPER) -> np.n
             corners.append(np.where(np.array(mask, dtype=bool), hi, lo))
     local = np.array(corners)  # (24, 3)
     return local @ grasps.rotation.transpose(0, 2, 1) + grasps.position[:, None, :]
+
+
+def hand_hull(gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = None, sweep: float = 0.0):
+    """(lower, upper) corners, grasp frame, of the one box that holds the open hand's fingers, palm and the
+    closing region between the fingers, swept `sweep` back along the approach (its way in from a pre-grasp
+    pose that far behind)."""
+    w = gripper.max_opening if opening is None else float(opening)
+    d, t, h, p = gripper.finger_depth, gripper.finger_thickness, gripper.finger_height, gripper.palm_depth
+    return np.array([-d / 2 - p - sweep, -w / 2 - t, -h / 2]), np.array([d / 2, w / 2 + t, h / 2])
+
+
+def hull_enters_boxes(grasps: Grasps, boxes, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """(M,) bool: the grasp-frame box (lower, upper), placed at each grasp, overlaps one of the world-axis-aligned
+    `boxes` [(lower, upper), ...] (touching counts). Exact for solids, whatever the points: the separating-axis
+    test of two boxes (the 3 world axes, the grasp's 3 axes and their 9 cross products)."""
+    out = np.zeros(len(grasps), dtype=bool)
+    if len(grasps) == 0 or len(boxes) == 0:
+        return out
+    lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
+    axes = grasps.rotation  # (M, 3, 3): column j is the grasp's axis j
+    half = (upper - lower) / 2
+    centre = grasps.position + axes @ ((upper + lower) / 2)  # (M, 3)
+    world = np.eye(3)
+    crosses = np.cross(world[None, :, None, :], axes.transpose(0, 2, 1)[:, None, :, :]).reshape(len(grasps), 9, 3)
+    candidates = np.concatenate([np.broadcast_to(world, (len(grasps), 3, 3)), axes.transpose(0, 2, 1), crosses], 1)
+    # Each axis L (M, 15, 3): the hull's radius along it, sum_j half_j |L . axis_j|.
+    hull_radius = np.abs(candidates @ axes) @ half  # (M, 15)
+    for lo, hi in boxes:
+        lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+        box_radius = np.abs(candidates) @ ((hi - lo) / 2)  # (M, 15)
+        gap = np.abs(np.einsum("mli,mi->ml", candidates, (hi + lo) / 2 - centre))
+        # A near-zero cross product (parallel axes) gives 0 > 0: never a false separation.
+        out |= ~(gap > hull_radius + box_radius + SLACK).any(1)
+    return out
 
 
 def body_reach(gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = None, margin: float = 0.0) -> float:

@@ -85,13 +85,14 @@ class DetectOptions(BaseModel):
     keep_out: list[Coordinate] = Field(
         [],
         max_length=6 * MAX_KEEP_OUT_BOXES,
-        description="Boxes of fixtures the fingers may not close on, such as a bin's walls and the table, in the "
+        description="Boxes of fixtures the hand may not enter, such as a bin's walls and the table, in the "
         "frame of the points: 6 numbers per box (x, y, z of its lower corner, then of its upper corner; for the "
-        "binary forms, repeat the query parameter). Grasps whose closing region (the space between the fingers, "
-        f"opened to max_opening) holds a posted point inside a box are dropped. At most {MAX_KEEP_OUT_BOXES} "
-        "boxes. Independent of the workspace crop: the network may still see the fixtures. Shares "
-        "collision_check's budget: the points tested (all posted points for collision_check, those in a box "
-        "for this) × top_k. Points removed by remove_table are gone and not counted.",
+        "binary forms, repeat the query parameter). Grasps whose open hand (fingers, palm and the space between "
+        "the fingers, opened to max_opening) overlaps a box, at the grasp or on its straight way in from the "
+        "pre-grasp pose 5 cm behind, are dropped. The boxes are solids: a finger cannot pass between a sparse "
+        "cloud's points inside one. No collision_margin is added: make a box as large as the clearance wanted. "
+        f"At most {MAX_KEEP_OUT_BOXES} boxes. Independent of the workspace crop: the network may still see the "
+        "fixtures. Costs per box, not per point: not counted in collision_check's budget.",
     )
     camera_position: Vector3 | None = Field(
         None,

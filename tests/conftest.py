@@ -229,6 +229,17 @@ def plate_scene() -> np.ndarray:
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 
 
+def hand_enters_keep_out(grasps, keep_out) -> np.ndarray:
+    """(M,) bool: the service's keep_out test, the open hand at full opening swept to its pre-grasp pose
+    overlapping one of the boxes [(lower, upper), ...]: what a keep-out request must have dropped."""
+    import numpy as np
+
+    from model.gripper import DEFAULT_GRIPPER, PRE_GRASP_BACKOFF, hand_hull, hull_enters_boxes
+
+    boxes = [(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)) for lo, hi in keep_out]
+    return hull_enters_boxes(grasps, boxes, *hand_hull(DEFAULT_GRIPPER, None, PRE_GRASP_BACKOFF))
+
+
 def chromium_dump_dom(url: str, profile: Path, *flags: str, timeout: float = 120) -> subprocess.CompletedProcess:
     """The DOM of `url` after headless Chromium ran its scripts (`--dump-dom`); `profile` is a fresh
     user-data folder. Every host but 127.0.0.1 resolves to nothing: a page that needs the network stays blank."""

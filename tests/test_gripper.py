@@ -5,7 +5,16 @@ from scipy.spatial.transform import Rotation
 
 from model.geometry import Grasps, euler_to_matrix
 from model.gripper import DEFAULT_GRIPPER as G
-from model.gripper import CloudIndex, body_reach, closing_region_mask, gripper_collides, held_counts
+from model.gripper import (
+    PRE_GRASP_BACKOFF,
+    CloudIndex,
+    body_reach,
+    closing_region_mask,
+    gripper_collides,
+    hand_hull,
+    held_counts,
+    hull_enters_boxes,
+)
 
 
 def box_cloud(center, size, n=400, seed=0):
@@ -84,14 +93,31 @@ def test_cloud_index_with_a_region_answers_alike():
     np.testing.assert_array_equal(gripper_collides(on_face, face), reference_gripper_collides(on_face, face))
 
 
-def test_held_is_the_closing_region_mask():
-    cloud = box_scene(4000, seed=12).astype(np.float64)
-    g = grasps_near(cloud, 200, 13)
-    index = CloudIndex(cloud, (g.position.min(0), g.position.max(0)), body_reach(G))
-    for opening in (None, 0.04):
-        ref = closing_region_mask(cloud, g, G, opening).any(1)
-        assert 0.05 < ref.mean() < 0.95  # both answers occur
-        np.testing.assert_array_equal(index.held(g, G, opening), ref)
+def test_hull_enters_boxes_is_the_overlap_of_the_two_solids():
+    """The separating-axis answer against the hull sampled on a 2 mm grid: a sample inside the box means
+    overlap, and an overlap puts some sample within half the grid's diagonal of the box."""
+    rng = np.random.default_rng(3)
+    n = 600
+    g = Grasps(rng.uniform(-0.1, 0.1, (n, 3)), Rotation.random(n, random_state=4).as_matrix(), G.max_opening, 1.0)
+    box = (np.array([-0.03, -0.02, -0.01]), np.array([0.04, 0.05, 0.0]))
+    lower, upper = hand_hull(G, 0.05, sweep=PRE_GRASP_BACKOFF)
+    entered = hull_enters_boxes(g, [box, (np.full(3, 5.0), np.full(3, 6.0))], lower, upper)
+    assert 0.1 < entered.mean() < 0.9
+    step = 0.002
+    axes = [np.append(np.arange(lower[k], upper[k], step), upper[k]) for k in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    tolerance = step * np.sqrt(3) / 2
+    for m in range(n):
+        world = grid @ g.rotation[m].T + g.position[m]
+        inside = ((world >= box[0]) & (world <= box[1])).all(1).any()
+        near = ((world >= box[0] - tolerance) & (world <= box[1] + tolerance)).all(1).any()
+        assert entered[m] if inside else True, m
+        assert near if entered[m] else True, m
+    # The hull is the open hand's boxes and the closing region between them, exactly, swept back along the approach.
+    parts = [*G.boxes(0.05).values(), G.closing_box(0.05)]
+    np.testing.assert_allclose(lower + [PRE_GRASP_BACKOFF, 0, 0], np.min([lo for lo, _ in parts], 0))
+    np.testing.assert_allclose(upper, np.max([hi for _, hi in parts], 0))
+    assert not hull_enters_boxes(g, [], lower, upper).any()
 
 
 def test_held_counts_are_the_closing_region_masks_sums():

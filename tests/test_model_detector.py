@@ -6,6 +6,7 @@ import torch
 from conftest import (
     PLATE_THICKNESS,
     card_scene,
+    hand_enters_keep_out,
     lying_cylinder_scene,
     plate_scene,
     standing_cylinder_scene,
@@ -24,7 +25,7 @@ from model.detector import (
     rotation_to_z,
 )
 from model.geometry import Grasps, rotation_distance
-from model.gripper import DEFAULT_GRIPPER, closing_region_mask, gripper_collides
+from model.gripper import DEFAULT_GRIPPER, closing_region_mask, gripper_collides, hand_corners
 from model.network import GDN, knn, knn_dense, knn_kdtree, named_config
 from model.occlusion import OcclusionMap
 
@@ -143,39 +144,65 @@ def test_collision_check_cost_is_bounded(detector):
     assert len(detector.detect(pts, top_k=10, max_collision_tests=1).grasps) == 10  # no collision check, no cost
 
 
-def test_keep_out_boxes_drop_exactly_the_grasps_that_hold_a_point_in_one(detector):
-    # A wall beside the object, in a keep-out box but inside the crop: the network sees it, the fingers may not
-    # close on it.
+def test_keep_out_boxes_drop_exactly_the_grasps_whose_open_hand_enters_one(detector):
+    # A wall beside the object, in a keep-out box but inside the crop: the network sees it, the hand may not
+    # enter it, neither where it stands nor on its way in.
     pts = cloud(seed=10)
     rng = np.random.default_rng(1)
     wall = np.column_stack([rng.uniform(0.045, 0.055, 2000), rng.uniform(-0.1, 0.1, 2000), rng.uniform(0, 0.1, 2000)])
     scene = np.concatenate([pts, wall])
     crop = ([-0.2] * 3, [0.2] * 3)
     keep_out = [([0.044, -0.2, -0.2], [0.056, 0.2, 0.2]), ([5.0] * 3, [6.0] * 3)]  # the wall, and a box far away
-    fixtures = scene[(scene[:, 0] >= 0.044) & (scene[:, 0] <= 0.056)]
     top_k = 5
     clear = detector.detect(scene, top_k=top_k, workspace=crop, keep_out=keep_out)
     ranked = detector.detect(scene, top_k=400, workspace=crop).grasps
-    holds = closing_region_mask(fixtures, ranked).any(1)
-    assert holds[: np.flatnonzero(~holds)[top_k - 1]].any(), "the wall should lie between some grasps' fingers"
-    np.testing.assert_allclose(clear.grasps.position, ranked[np.flatnonzero(~holds)[:top_k]].position, atol=1e-9)
+    enters = hand_enters_keep_out(ranked, keep_out)
+    assert enters[: np.flatnonzero(~enters)[top_k - 1]].any(), "some better grasps should reach into the wall"
+    fixtures = scene[(scene[:, 0] >= 0.044) & (scene[:, 0] <= 0.056)]
+    assert (enters & ~closing_region_mask(fixtures, ranked).any(1)).any(), "and some without one between the fingers"
+    np.testing.assert_allclose(clear.grasps.position, ranked[np.flatnonzero(~enters)[:top_k]].position, atol=1e-9)
     assert clear.points_in_workspace == len(scene), "keep-out boxes crop nothing"
-    # Its cost is the points in the boxes × top_k, within the collision budget.
-    n = len(fixtures) * top_k
-    with pytest.raises(DetectorInputError, match="keep_out on"):
-        detector.detect(scene, top_k=top_k, workspace=crop, keep_out=keep_out, max_collision_tests=n - 1)
-    with pytest.raises(DetectorInputError, match="collision_check and keep_out"):
+    # Solids cost per box, not per point: keep_out alone is never refused for cost.
+    cheap = detector.detect(scene, top_k=top_k, workspace=crop, keep_out=keep_out, max_collision_tests=1)
+    np.testing.assert_array_equal(cheap.grasps.position, clear.grasps.position)
+    with pytest.raises(DetectorInputError, match="collision_check on"):
         detector.detect(
             scene,
             top_k=top_k,
             workspace=crop,
             collision_check=True,
             keep_out=keep_out,
-            max_collision_tests=len(scene) * top_k,
+            max_collision_tests=len(scene) * top_k - 1,
         )
     with pytest.raises(DetectorInputError, match=r"keep_out box 0: lower corner .* exceeds upper corner") as bad:
         detector.detect(scene, top_k=top_k, keep_out=[(keep_out[0][1], keep_out[0][0])])
     assert bad.value.field == "keep_out"
+
+
+def test_a_finger_cannot_pass_between_a_sparse_tables_points_into_a_keep_out_box(detector):
+    """Table points every 25 mm, none under the fingers of a top-down grasp whose fingertips stand 5 mm below the
+    table top: the points let it through; the table's keep-out box, a solid, does not, and the backoff raises
+    the hand until it is clear of the box."""
+    rng = np.random.default_rng(2)
+    block = rng.uniform([-0.02, -0.02, 0.0], [0.02, 0.02, 0.03], (3000, 3))
+    block[:, 0] = np.where(rng.random(3000) < 0.5, np.sign(block[:, 0]) * 0.02, block[:, 0])  # its two sides
+    grid = np.arange(-0.1375, 0.14, 0.025)
+    table = np.stack(np.meshgrid(grid, grid, [0.0], indexing="ij"), -1).reshape(-1, 3)
+    table = table[(np.abs(table[:, 0]) > 0.02) | (np.abs(table[:, 1]) > 0.02)]
+    scene = np.concatenate([block, table])
+    approach, closing = np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0])
+    rotation = np.stack([approach, closing, np.cross(approach, closing)], axis=1)
+    dip = 0.005
+    cand = Grasps(np.array([[0.0, 0.0, DEFAULT_GRIPPER.finger_depth / 2 - dip]]), rotation[None], 0.0986, 1.0)
+    identity, nms = (np.eye(3), np.zeros(3)), (0.02, 5.0)
+    through, _ = detector._select(cand, scene, identity, scene, None, 1, None, None, *nms)
+    assert len(through) == 1, "no table point lies in the fingers: the points alone let the fingertips into it"
+    table_box = [(np.array([-0.15, -0.15, -1.0]), np.array([0.15, 0.15, 0.0]))]
+    kept, _ = detector._select(cand, scene, identity, scene, table_box, 1, None, None, *nms)
+    assert len(kept) == 0
+    raised, _, back = detector._backed_off(cand, scene, identity, scene, table_box, 1, None, None, *nms)
+    assert len(raised) == 1 and back > dip
+    assert hand_corners(raised)[0, :, 2].min() > 0, "the whole hand stays above the table top"
 
 
 def test_camera_position_drops_exactly_the_grasps_whose_fingers_sweep_just_behind_what_the_camera_saw(detector):

@@ -17,6 +17,7 @@ from conftest import (
     SEEN_FROM,
     box_scene,
     card_scene,
+    hand_enters_keep_out,
     lying_cylinder_scene,
     plate_scene,
     seen_faces,
@@ -177,8 +178,9 @@ def test_collision_check_drops_exactly_the_colliding_grasps(http):
     assert not gripper_collides(cloud, checked, DEFAULT_GRIPPER).any()
 
 
-def test_a_keep_out_box_drops_exactly_the_grasps_that_would_close_on_a_bin_wall(http):
-    # A bin's wall 1-1.5 cm from the box's +x face, in a keep-out box: a hand closing along x would hold it.
+def test_a_keep_out_box_drops_exactly_the_grasps_whose_hand_would_enter_a_bin_wall(http):
+    # A bin's wall 1-1.5 cm from the box's +x face, in a keep-out box: a hand closing along x would hold it, one
+    # coming in from +x would pass through it.
     rng = np.random.default_rng(0)
     wall = np.column_stack([rng.uniform(0.04, 0.045, 600), rng.uniform(-0.1, 0.1, 600), rng.uniform(0.0, 0.06, 600)])
     scene = np.concatenate([CLOUD, wall.astype(np.float32)])
@@ -186,10 +188,11 @@ def test_a_keep_out_box_drops_exactly_the_grasps_that_would_close_on_a_bin_wall(
     top_k = 20
     clear = as_grasps(detect(http, scene, top_k=top_k, keep_out=box))
     candidates = as_grasps(detect(http, scene, top_k=100))
-    holds = closing_region_mask(wall, candidates, DEFAULT_GRIPPER).any(1)
-    assert holds[: np.flatnonzero(~holds)[top_k - 1]].any(), "some candidates should hold wall points"
+    enters = hand_enters_keep_out(candidates, [(box[:3], box[3:])])
+    assert enters[: np.flatnonzero(~enters)[top_k - 1]].any(), "some candidates should reach into the wall"
+    assert enters[closing_region_mask(wall, candidates, DEFAULT_GRIPPER).any(1)].all(), "as all that would hold it"
     assert len(clear) == top_k
-    np.testing.assert_allclose(clear.position, candidates[np.flatnonzero(~holds)[:top_k]].position, atol=1e-9)
+    np.testing.assert_allclose(clear.position, candidates[np.flatnonzero(~enters)[:top_k]].position, atol=1e-9)
     # A box is 6 numbers; anything else is refused, by name.
     r = http.post("/detect", json={"points": CLOUD.tolist(), "keep_out": box[:5]})
     assert r.status_code == 422 and "keep_out" in r.text

@@ -134,7 +134,7 @@ class Request:
         pos, rot, score = decoded
         cand = Grasps(pos, rot, self.det.gripper.max_opening, score)
         cloud = self.cloud if self.collision else None
-        kept, _ = stage(
+        kept, *_ = stage(
             "select (nms+widths+collision)",
             lambda: self.det._select(
                 cand,

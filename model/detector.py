@@ -115,6 +115,8 @@ class Detection:
     points_used: int  # given to the network (resampled to its input size); 0 when the workspace held too few
     timings: dict = field(default_factory=dict)  # preprocess_s, network_s, decode_nms_s, collision_s
     backed_off: float = 0.0  # m the grasps were moved back along their approach (Detector._backed_off); 0: not
+    # The collision budget (max_collision_tests) ran out before top_k free grasps were found: more may be free.
+    budget_spent: bool = False
 
 
 def check_box(box, what: str, field: str) -> None:
@@ -436,6 +438,7 @@ class Detector:
         t1 = time.perf_counter()
         grasps = {i: Grasps.empty() for i in range(len(clouds))}
         backed_off = dict.fromkeys(range(len(clouds)), 0.0)
+        spent = dict.fromkeys(range(len(clouds)), False)
         network_s = collision_s = 0.0
         m = self.model.config.num_grasp_points
         for start in range(0, len(runnable), NETWORK_CHUNK):
@@ -461,11 +464,12 @@ class Detector:
                         hidden = HiddenSides(objects[i], camera_position, unseen[0], up)
                 pads = PadCheck(objects[i], outlines=outline_check) if antipodal_check else None
                 tests = {"margin": collision_margin, "unseen": unseen, "pads": pads, "hidden": hidden}
-                grasps[i], seconds = self._select(*selection, **tests)
+                grasps[i], seconds, spent[i] = self._select(*selection, **tests)
                 collision_s += seconds
                 if collision_check and len(grasps[i]) == 0:
-                    grasps[i], seconds, backed_off[i] = self._backed_off(*selection, **tests)
+                    grasps[i], seconds, backed_off[i], spent_backing_off = self._backed_off(*selection, **tests)
                     collision_s += seconds
+                    spent[i] |= spent_backing_off
         # Every detection of a batch reports the batch's times.
         timings = {
             "preprocess_s": t1 - t0,
@@ -481,12 +485,14 @@ class Detector:
                 len(cropped[i]) if i in prepared else 0,
                 dict(timings),
                 backed_off[i],
+                spent[i],
             )
             for i in range(len(clouds))
         ]
 
     def _backed_off(self, cand: Grasps, net_points: np.ndarray, to_input, cloud, fixtures, top_k, *options, **tests):
-        """When no candidate's open hand is clear of the cloud: (grasps, seconds, the distance they were moved).
+        """When no candidate's open hand is clear of the cloud: (grasps, seconds, the distance they were moved,
+        whether a step's share of the collision budget ran out before one gave top_k).
         The MAX_SEARCH best candidates, moved back along their approach by each of BACKOFF_STEPS in turn, through
         the same selection (each step with BACKOFF_STEP_BUDGET of one more collision budget) with those that no
         longer hold MIN_HELD_POINTS of the network's points between the fingers dropped first; the first step that
@@ -496,10 +502,10 @@ class Detector:
         max_opening, budget, *nms = options
         ranked = cand[best_first(cand.score, MAX_SEARCH)[0][:MAX_SEARCH]]
         share = None if budget is None else int(budget * BACKOFF_STEP_BUDGET)
-        seconds = 0.0
+        seconds, spent = 0.0, False
         for back in BACKOFF_STEPS:
             moved = Grasps(ranked.position - back * ranked.approach, ranked.rotation, ranked.width, ranked.score)
-            kept, t = self._select(
+            kept, t, step_spent = self._select(
                 moved,
                 net_points,
                 to_input,
@@ -513,9 +519,10 @@ class Detector:
                 **tests,  # margin, unseen, pads, hidden: as _select takes them
             )
             seconds += t
+            spent |= step_spent
             if len(kept):
-                return kept, seconds, back
-        return Grasps.empty(), seconds, 0.0
+                return kept, seconds, back, spent
+        return Grasps.empty(), seconds, 0.0, spent
 
     def _select(
         self,
@@ -534,9 +541,10 @@ class Detector:
         unseen: tuple[OcclusionMap, float] | None = None,
         pads: PadCheck | None = None,
         hidden: HiddenSides | None = None,
-    ) -> tuple[Grasps, float]:
+    ) -> tuple[Grasps, float, bool]:
         """The first top_k candidates, best first, that pass the filters and survive NMS, in the
-        input frame with their widths; and the seconds spent on collision tests.
+        input frame with their widths; the seconds spent on collision tests; and whether the collision
+        budget ran out before top_k were found.
 
         Order: max_opening, and min_held (at least that many of `net_points` between the fingers at full opening),
         drop candidates before NMS (a grasp too wide for the hand, or holding nothing, suppresses
@@ -563,7 +571,7 @@ class Detector:
         if max_opening is None and not tests and not per_grasp and not min_held:
             kept = cand[nms_indices(cand.position, cand.rotation, cand.score, nms_distance, nms_angle_deg, top_k)]
             kept.width = required_opening(net_points, kept, self.gripper, WIDTH_MARGIN)
-            return kept.transformed(*to_input), 0.0
+            return kept.transformed(*to_input), 0.0, False
         ranked = cand[best_first(cand.score, MAX_SEARCH)[0][:MAX_SEARCH]]  # a partial sort: as sorted_by_score
         width = np.full(len(ranked), np.nan)
         # Grasps that may be tested: each costs one test per point tested against.
@@ -573,7 +581,7 @@ class Detector:
         nms = GreedyNMS(nms_distance, nms_angle_deg)
         kept: list[int] = []
         pending = np.zeros(0, dtype=np.int64)  # NMS survivors not yet collision-tested, best first
-        collision_s, start, in_input, tested = 0.0, 0, None, 0
+        collision_s, start, in_input, tested, spent = 0.0, 0, None, 0, False
         hidden_left = MAX_HIDDEN_TESTS  # grasps the guessed-unseen-side test may still judge (its cost bound)
         while len(kept) < top_k and start < len(ranked):
             block = np.arange(start, min(start + SEARCH_BLOCK, len(ranked)))
@@ -621,10 +629,12 @@ class Detector:
             tested += len(todo)
             kept.extend(todo[~hits].tolist())
             if tests_left == 0 or hidden_left == 0:
+                # tests_left counts candidates when there is no budget: running out of those is not the budget's doing
+                spent = bool(tests) and collision_budget is not None and tests_left == 0 and len(kept) < top_k
                 break
         kept = np.asarray(kept[:top_k], dtype=np.int64)
         out = ranked[kept]
         out.width = (
             width[kept] if max_opening is not None else required_opening(net_points, out, self.gripper, WIDTH_MARGIN)
         )
-        return out.transformed(*to_input), collision_s
+        return out.transformed(*to_input), collision_s, spent

@@ -158,7 +158,7 @@ async def _run(request: Request, accepted: tuple[str, ...], parse, batch: bool, 
             "points_in_workspace": r.points_in_workspace,
             "points_used": r.points_used,
             "grasps": grasp_records(r.grasps, d.gripper),
-            "warnings": cloud_warnings + backed_off_warning(r.backed_off),
+            "warnings": cloud_warnings + backed_off_warning(r.backed_off) + budget_warning(r.budget_spent),
         }
         | ({"graspnet": graspnet_rows(r.grasps, d.gripper).tolist()} if output_format == "graspnet" else {})
         for r, cloud_warnings in zip(detections, warnings)
@@ -175,6 +175,21 @@ def backed_off_warning(distance: float) -> list[dict]:
             "code": "backed_off",
             "message": f"no candidate's open hand was clear of the cloud: these grasps were moved back "
             f"{distance * 1000:.0f} mm along their approach, and hold the object less deep between the fingers",
+        }
+    ]
+
+
+def budget_warning(spent: bool) -> list[dict]:
+    """The `collision_budget_spent` warning of a detection whose search for free grasps the budget cut short."""
+    if not spent:
+        return []
+    return [
+        {
+            "code": "collision_budget_spent",
+            "message": "the collision check's budget (GDN_MAX_COLLISION_TESTS: posted points x grasps tested, "
+            "shared by a batch's clouds) ran out before top_k free grasps were found, so fewer came back, or "
+            "backed-off ones, where more may be free: send fewer points (voxel_size, a tighter workspace does "
+            "not help: every posted point is tested) or ask for fewer grasps",
         }
     ]
 

@@ -142,6 +142,15 @@ def test_collision_check_cost_is_bounded(detector):
     d = detector.detect(pts, top_k=10, collision_check=True, max_collision_tests=5000)  # room for exactly 10 tests
     assert len(d.grasps) <= 10
     assert len(detector.detect(pts, top_k=10, max_collision_tests=1).grasps) == 10  # no collision check, no cost
+    # A search cut short by the budget says so; one that found top_k, or that tested all it could, does not.
+    unbounded = detector.detect(pts, top_k=10, collision_check=True, collision_margin=0.01)
+    assert 0 < len(unbounded.grasps) and not unbounded.budget_spent
+    ranked = detector.detect(pts, top_k=400).grasps
+    free = ~gripper_collides(pts, ranked, margin=0.01)
+    assert not free[:10].all(), "some of the best candidates should collide"
+    tight = detector.detect(pts, top_k=10, collision_check=True, collision_margin=0.01, max_collision_tests=5000)
+    assert len(tight.grasps) < 10 and tight.budget_spent
+    assert not d.budget_spent if len(d.grasps) == 10 else d.budget_spent
 
 
 def test_keep_out_boxes_drop_exactly_the_grasps_whose_open_hand_enters_one(detector):
@@ -195,12 +204,12 @@ def test_a_finger_cannot_pass_between_a_sparse_tables_points_into_a_keep_out_box
     dip = 0.005
     cand = Grasps(np.array([[0.0, 0.0, DEFAULT_GRIPPER.finger_depth / 2 - dip]]), rotation[None], 0.0986, 1.0)
     identity, nms = (np.eye(3), np.zeros(3)), (0.02, 5.0)
-    through, _ = detector._select(cand, scene, identity, scene, None, 1, None, None, *nms)
+    through, *_ = detector._select(cand, scene, identity, scene, None, 1, None, None, *nms)
     assert len(through) == 1, "no table point lies in the fingers: the points alone let the fingertips into it"
     table_box = [(np.array([-0.15, -0.15, -1.0]), np.array([0.15, 0.15, 0.0]))]
-    kept, _ = detector._select(cand, scene, identity, scene, table_box, 1, None, None, *nms)
+    kept, *_ = detector._select(cand, scene, identity, scene, table_box, 1, None, None, *nms)
     assert len(kept) == 0
-    raised, _, back = detector._backed_off(cand, scene, identity, scene, table_box, 1, None, None, *nms)
+    raised, _, back, _ = detector._backed_off(cand, scene, identity, scene, table_box, 1, None, None, *nms)
     assert len(raised) == 1 and back > dip
     assert hand_corners(raised)[0, :, 2].min() > 0, "the whole hand stays above the table top"
 
@@ -398,8 +407,8 @@ def test_non_finite_candidates_are_dropped_before_selection(detector, field, cap
     getattr(broken, field)[bad] = np.inf if field == "score" else np.nan
     frame = (np.eye(3), np.zeros(3))
     for cloud, max_opening in ((None, None), (net_points, 0.06)):
-        got, _ = detector._select(broken, net_points, frame, cloud, None, 20, max_opening, None, 0.02, 30.0)
-        expected, _ = detector._select(
+        got, *_ = detector._select(broken, net_points, frame, cloud, None, 20, max_opening, None, 0.02, 30.0)
+        expected, *_ = detector._select(
             cand[np.setdiff1d(np.arange(n), bad)], net_points, frame, cloud, None, 20, max_opening, None, 0.02, 30.0
         )
         assert len(got) == len(expected) > 0
@@ -476,7 +485,7 @@ def test_selection_equals_its_definition_with_the_previous_implementation(detect
     to_input = (rotation_to_z([0.2, 0.1, 1.0]).T, np.array([0.3, -0.2, 0.1]))
     cloud_in = scene @ to_input[0].T + to_input[1]  # the posted cloud, in the input frame
     top_k = 30
-    got, _ = detector._select(cand, net_points, to_input, cloud_in, None, top_k, max_opening, None, 0.02, 5.0)
+    got, *_ = detector._select(cand, net_points, to_input, cloud_in, None, top_k, max_opening, None, 0.02, 5.0)
 
     ranked = cand.sorted_by_score()
     width = reference_required_opening(net_points, ranked, DEFAULT_GRIPPER, WIDTH_MARGIN)
@@ -556,7 +565,7 @@ def test_a_hand_dipping_into_the_table_is_raised_only_as_far_as_the_nearest_step
     cand = Grasps(centre[None], rotation[None], DEFAULT_GRIPPER.max_opening, 1.0)
     identity = (np.eye(3), np.zeros(3))
     assert gripper_collides(scene, cand).all(), "where it stands, the fingertips are in the table"
-    kept, _, back = detector._backed_off(cand, scene, identity, scene, None, 1, None, None, 0.02, 5.0, margin=0.0)
+    kept, _, back, _ = detector._backed_off(cand, scene, identity, scene, None, 1, None, None, 0.02, 5.0, margin=0.0)
     assert len(kept) == 1 and back == BACKOFF_STEPS[0]
     tips = kept.position[0, 2] - DEFAULT_GRIPPER.finger_depth / 2  # the hand points straight down
     assert 0 < tips < PLATE_THICKNESS, "the fingertips reach below the plate's top, clear of the table"

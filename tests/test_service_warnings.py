@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import box_scene
+from conftest import box_scene, serve
 
 CLOUD = box_scene(2048, seed=0)
 # The same scene seen by a camera 0.6 m above the table looking down, in the camera's frame (z forward).
@@ -67,3 +67,19 @@ def test_batch_results_carry_their_own_warnings(http):
     r = http.post("/detect/batch", json={"clouds": [CLOUD.tolist(), (CLOUD * 1000).tolist()], "top_k": 2})
     assert r.status_code == 200, r.text
     assert [[w["code"] for w in x["warnings"]] for x in r.json()["results"]] == [[], ["millimetres"]]
+
+
+def test_a_search_the_collision_budget_cut_short_says_so(http, tmp_path):
+    """Room for exactly top_k collision tests (GDN_MAX_COLLISION_TESTS = points x top_k): with a 1 cm clearance
+    some of the 10 best candidates collide, so fewer come back, and the result says why; the default budget
+    finds all 10 and says nothing."""
+    ask = {"points": CLOUD.tolist(), "top_k": 10, "collision_check": True, "collision_margin": 0.01}
+    roomy = http.post("/detect", json=ask).json()
+    assert len(roomy["grasps"]) == 10 and roomy["warnings"] == []
+    with serve(tmp_path, GDN_MAX_COLLISION_TESTS=str(len(CLOUD) * 10)) as tight:
+        with tight.client() as client:
+            r = client.post("/detect", json=ask)
+    assert r.status_code == 200, r.text
+    assert 0 < len(r.json()["grasps"]) < 10
+    spent = [w for w in r.json()["warnings"] if w["code"] == "collision_budget_spent"]
+    assert len(spent) == 1 and "GDN_MAX_COLLISION_TESTS" in spent[0]["message"]

@@ -422,7 +422,7 @@ class Detector:
         collision_budget = max_collision_tests if collision_check else None
         t0 = time.perf_counter()
         cropped = checked if workspace is None else [pts[in_box(pts, workspace)] for pts in checked]
-        fixtures = [tuple(map(np.asarray, box)) for box in keep_out] or None  # solids the hand may not enter
+        fixtures = list(keep_out) or None  # solids the hand may not enter (keep-out boxes)
         objects = cropped  # what the fingers may land on: the antipodal test's points
         antipodal_check = antipodal_check or outline_check
         if keep_out and (antipodal_check or complete_hidden):  # the table and walls are no object to mirror

@@ -237,9 +237,10 @@ def hand_hull(gripper: GripperSpec = DEFAULT_GRIPPER, opening: float | None = No
     """(lower, upper) corners, grasp frame, of the one box that holds the open hand's fingers, palm and the
     closing region between the fingers, swept `sweep` back along the approach (its way in from a pre-grasp
     pose that far behind)."""
-    w = gripper.max_opening if opening is None else float(opening)
-    d, t, h, p = gripper.finger_depth, gripper.finger_thickness, gripper.finger_height, gripper.palm_depth
-    return np.array([-d / 2 - p - sweep, -w / 2 - t, -h / 2]), np.array([d / 2, w / 2 + t, h / 2])
+    parts = [*gripper.boxes(opening).values(), gripper.closing_box(opening)]
+    lower, upper = np.min([lo for lo, _ in parts], 0), np.max([hi for _, hi in parts], 0)
+    lower[0] -= sweep
+    return lower, upper
 
 
 def hull_enters_boxes(grasps: Grasps, boxes, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:

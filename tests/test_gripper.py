@@ -113,10 +113,10 @@ def test_hull_enters_boxes_is_the_overlap_of_the_two_solids():
         near = ((world >= box[0] - tolerance) & (world <= box[1] + tolerance)).all(1).any()
         assert entered[m] if inside else True, m
         assert near if entered[m] else True, m
-    # The hull is the open hand's boxes and the closing region between them, exactly, swept back along the approach.
-    parts = [*G.boxes(0.05).values(), G.closing_box(0.05)]
-    np.testing.assert_allclose(lower + [PRE_GRASP_BACKOFF, 0, 0], np.min([lo for lo, _ in parts], 0))
-    np.testing.assert_allclose(upper, np.max([hi for _, hi in parts], 0))
+    # From the fingertips back past the palm and the way in, across both fingers' outer faces, one finger high.
+    d, t, h, p = G.finger_depth, G.finger_thickness, G.finger_height, G.palm_depth
+    np.testing.assert_allclose(lower, [-d / 2 - p - PRE_GRASP_BACKOFF, -0.025 - t, -h / 2])
+    np.testing.assert_allclose(upper, [d / 2, 0.025 + t, h / 2])
     assert not hull_enters_boxes(g, [], lower, upper).any()
 
 

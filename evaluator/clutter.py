@@ -27,8 +27,8 @@ from model.metrics import Rate
 from model.seeding import derive_seed as trial_seed
 
 from . import object_sets
-from .grasping import FAILURE_DETAILS, attempt, picture_title, protocol_params, save_picture, worker_context
-from .results import closed_on_counts, first_line, touched_counts, unseen_contacts, verdict
+from .grasping import ATTEMPT_DETAILS, attempt, picture_title, protocol_params, save_picture, worker_context
+from .results import closed_on_counts, first_line, touched_counts, unseen_contacts, verdict, warning_counts
 from .world import physics, scene
 from .world.sim_gripper import SimGripper
 
@@ -150,7 +150,7 @@ def run_trial(ctx: dict, spec: dict) -> dict:
                 "grasp_executed": a.grasp_executed,
                 "n_grasps": a.n_grasps or 0,
             }
-            row.update({k: v for k in FAILURE_DETAILS if (v := getattr(a, k)) is not None})
+            row.update({k: v for k in ATTEMPT_DETAILS if (v := getattr(a, k)) is not None})
             if not a.success or (spec["index"] < PICTURES and round_ == 0):
                 picture = ctx["images"] / f"clutter-{spec['index']:04d}-round{round_:02d}.jpg"
                 save_picture(
@@ -248,6 +248,7 @@ def summarize(records: list[dict]) -> dict:
         "touched": touched_counts(attempts),
         "closed_on": closed_on_counts(attempts),
         "unseen_contacts": unseen_contacts(attempts),
+        "warnings": warning_counts(attempts),
         "per_object": per_object(judged),
         "scenes": [
             {

@@ -63,8 +63,9 @@ PROTOCOL = 9
 # (depth quantisation puts some 0.7 mm off its face) lies in one
 FIXTURE_MARGIN = 0.0015
 PICTURE_SIZE = (640, 480)  # pixels of a report picture
-# What a failed attempt records of how it failed, beside its reason (`Attempt`); a clutter row carries them too
-FAILURE_DETAILS = ("touched", "contact_unseen_by", "closed_on")
+# What an attempt records beside its reason (`Attempt`): how a failed one failed, and what the service warned of;
+# a clutter row carries them too
+ATTEMPT_DETAILS = ("touched", "contact_unseen_by", "closed_on", "warnings")
 
 
 def worker_context(config: dict) -> dict:
@@ -169,6 +170,8 @@ class Attempt:
     contact_unseen_by: float | None = None
     # An empty grasp's: what each finger rests on once closed (`touched_names`; [] a finger that met nothing)
     closed_on: list[list[str]] | None = None
+    # The codes of the service's warnings on the answer the attempt used (backed_off, collision_budget_spent, ...)
+    warnings: list[str] | None = None
     picture: np.ndarray | None = field(default=None, repr=False)  # RGB at the grasp (hand open); not in the record
     # What the service saw and answered (for evaluator.view); not in the record
     cloud: np.ndarray | None = field(default=None, repr=False)
@@ -276,6 +279,7 @@ def attempt(ctx: dict, sc, hand: SimGripper, camera_pose: np.ndarray, seed: int,
         # Nothing keeps the clearance (a flat object: the fingertips reach the table): rather than a grasp backed
         # off farther, which holds less of the object, one with the approach test's own margin.
         det = ask(COLLISION_MARGIN)
+    out.warnings = sorted({w["code"] for w in det.warnings}) or None
     g = det.grasps
     out.cloud, out.grasps = cloud, g
     out.n_grasps = len(g)

@@ -204,6 +204,13 @@ def _touched_table(doc: _Doc, figures: dict) -> None:
         )
 
 
+def _warnings_table(doc: _Doc, warnings: dict[str, int]) -> None:
+    """How many attempts executed from an answer the service gave with each warning (records made before
+    warnings were recorded have none)."""
+    if warnings:
+        doc.table(["the service's answer warned", "attempts"], [[k, v] for k, v in warnings.items()])
+
+
 def _errors_table(doc: _Doc, errors: list[dict], what: str) -> None:
     """Every error, one row each, with the object(s) it concerns and how often the trial ran."""
     if errors:
@@ -324,6 +331,7 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
             )
         _reasons_table(doc, s["reasons"])
         _touched_table(doc, s)
+        _warnings_table(doc, s.get("warnings", {}))
         errors = [{"object": name, **e} for name, errs in s.get("errors_by_object", {}).items() for e in errs]
         _errors_table(doc, errors, "object")
 
@@ -375,6 +383,7 @@ def write_report(out: Path, summary: dict) -> tuple[Path, Path]:
             [[k, v] for k, v in sorted(c["attempt_reasons"].items(), key=lambda kv: -kv[1])],
         )
         _touched_table(doc, c)
+        _warnings_table(doc, c.get("warnings", {}))
         _errors_table(doc, [{**e, "objects": ", ".join(e["objects"])} for e in c["error_scenes"]], "objects")
 
     if "ap" in summary:

@@ -76,6 +76,15 @@ def closed_on_counts(attempts: list[dict]) -> dict[str, int]:
     return counts
 
 
+def warning_counts(attempts: list[dict]) -> dict[str, int]:
+    """How many attempts used an answer the service gave with each warning (`Attempt.warnings`)."""
+    counts: dict[str, int] = {}
+    for a in attempts:
+        for code in a.get("warnings", ()):
+            counts[code] = counts.get(code, 0) + 1
+    return dict(sorted(counts.items()))
+
+
 # A contact point farther than this from every posted point was on a surface the camera did not see
 # (the posted clouds' points lie a few mm apart on what it saw).
 UNSEEN_CONTACT = 0.005  # m

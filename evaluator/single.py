@@ -19,7 +19,16 @@ from model.seeding import derive_seed as trial_seed
 
 from . import object_sets
 from .grasping import attempt, picture_title, protocol_params, save_picture, snapshot, worker_context
-from .results import SCENE, closed_on_counts, error_record, first_line, touched_counts, unseen_contacts, verdict
+from .results import (
+    SCENE,
+    closed_on_counts,
+    error_record,
+    first_line,
+    touched_counts,
+    unseen_contacts,
+    verdict,
+    warning_counts,
+)
 from .view import save_view
 from .world import camera, scene
 from .world.sim_gripper import SimGripper
@@ -125,5 +134,6 @@ def summarize(records: list[dict]) -> dict:
         "touched": touched_counts(judged),
         "closed_on": closed_on_counts(judged),
         "unseen_contacts": unseen_contacts(judged),
+        "warnings": warning_counts(judged),
         "trials": len(records),
     }

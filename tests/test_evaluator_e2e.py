@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import typing
 from pathlib import Path
 
 import pybullet_data
@@ -19,6 +20,7 @@ import pytest
 from conftest import run_evaluator
 
 from model.metrics import Rate
+from service.schemas import CloudWarning
 
 REPO = Path(__file__).resolve().parent.parent
 TINY_DATASET = REPO / "tests" / "data" / "tiny_dataset"
@@ -107,6 +109,13 @@ def test_tasks_results_report_and_resume(live_server, object_dirs, tmp_path):
     assert summary["clutter"]["completion"]["trials"] == 1
     assert summary["clutter"]["grasp_success"]["trials"] == len(scene["attempts"])
     assert summary["clutter"]["redrops"] == scene["redrops"] >= 0
+    # Each attempt names the warnings of the answer it executed from, in the service's codes; the summary counts them.
+    codes = set(typing.get_args(CloudWarning.model_fields["code"].annotation))
+    attempts = single + scene["attempts"]
+    assert all(set(a.get("warnings", ())) <= codes for a in attempts)
+    for task, rows in (("single", judged), ("clutter", scene["attempts"])):
+        counted = {c: sum(c in a.get("warnings", ()) for a in rows) for c in sorted(codes)}
+        assert summary[task]["warnings"] == {c: n for c, n in counted.items() if n}
     contacts = [a for a in scene["attempts"] if a["reason"] in ("contact_before_closing", "collision_at_pregrasp")]
     assert all(a["touched"] and a["contact_unseen_by"] >= 0 for a in contacts)  # what the hand hit, and where
     assert summary["clutter"]["unseen_contacts"]["contacts"] == len(contacts)

@@ -74,8 +74,8 @@ def test_taking_a_picture_never_changes_the_simulation():
             pile.close()
 
 
-def test_contact_failures_are_counted_by_what_and_where_they_touched():
-    from evaluator.results import closed_on_counts, touched_counts, unseen_contacts
+def test_failures_are_counted_by_what_and_where_they_touched_and_warnings_by_code():
+    from evaluator.results import closed_on_counts, touched_counts, unseen_contacts, warning_counts
 
     rows = [{"touched": ["tray"]}, {"touched": ["object 003", "table", "target"]}, {}]
     assert touched_counts(rows) == {"tray": 1, "neighbour": 1, "table": 1, "target": 1}
@@ -85,11 +85,14 @@ def test_contact_failures_are_counted_by_what_and_where_they_touched():
     rows = [{"closed_on": [["target"], ["tray"]]}, {"closed_on": [["object 003"], ["table", "tray"]]}]
     rows += [{"closed_on": [["target"], []]}, {"closed_on": [[], []]}, {"touched": ["tray"]}]
     assert closed_on_counts(rows) == {"tray": 2, "neighbour": 1, "table": 1, "target or nothing": 2}
+    # What the service warned of, per attempt that used such an answer.
+    rows = [{"warnings": ["backed_off", "collision_budget_spent"]}, {"warnings": ["backed_off"]}, {"touched": ["tray"]}]
+    assert warning_counts(rows) == {"backed_off": 2, "collision_budget_spent": 1}
 
 
-def test_every_failure_detail_is_a_field_of_an_attempt():
+def test_every_attempt_detail_is_a_field_of_an_attempt():
     from dataclasses import fields
 
-    from evaluator.grasping import FAILURE_DETAILS, Attempt
+    from evaluator.grasping import ATTEMPT_DETAILS, Attempt
 
-    assert set(FAILURE_DETAILS) <= {f.name for f in fields(Attempt)}  # clutter rows copy them by name
+    assert set(ATTEMPT_DETAILS) <= {f.name for f in fields(Attempt)}  # clutter rows copy them by name

@@ -74,7 +74,7 @@ NETWORK_CHUNK = 1
 # steps), steps that found nothing within their share left flat objects with no grasp at all.
 BACKOFF_STEPS = (0.005, 0.01, 0.02, 0.03)
 BACKOFF_STEP_BUDGET = 1 / 3
-# With complete_hidden, at most this many grasps per cloud are judged by its test (about 11 ms each,
+# With complete_hidden, at most this many grasps per cloud are judged by its test (about 10 ms each,
 # bench/bench_filters.py); the search ends there, so a request whose candidates it keeps refusing stays bounded.
 MAX_HIDDEN_TESTS = 512
 MAX_COLLISION_MARGIN = 0.05  # m: a clearance beyond this would leave no grasp on most objects

@@ -8,7 +8,7 @@ meet something there; farther behind, the space is more likely empty (objects a 
 few centimetres deep), and a far finger of a grasp across an object sits there by design.
 
 OcclusionMap bins the posted points by direction from the camera (a gnomonic projection about the
-cloud's mean direction, cells of OCCLUSION_CELL radians) and keeps each cell's nearest range. A query
+cloud's mean direction, cells of OCCLUSION_CELL radians) and keeps each cell's nearest range, in a dense grid. A query
 point lies `depth_behind` metres behind the first surface on its line of sight (NaN where no point was
 seen in its direction: nothing is known, so nothing is claimed). `finger_sweep` samples the space the
 two fingers sweep on their straight way in from the pre-grasp pose.
@@ -29,11 +29,19 @@ SURFACE_THICKNESS = 0.005
 # m: the default band behind the first surface in which a finger may not pass (occlusion_depth).
 OCCLUSION_DEPTH = 0.03
 MAX_OCCLUSION_DEPTH = 0.1
+# degrees: directions farther than this from the cloud's mean direction, along either image axis, are not mapped
+# (a 140° field of view: wider than depth cameras see). It bounds the grid to about 1,400 × 1,400 cells.
+MAX_OFF_AXIS_DEG = 70.0
+MAX_OFF_AXIS = float(np.tan(np.radians(MAX_OFF_AXIS_DEG)))
 SWEEP_STEP = 0.01  # m: spacing of the samples along the approach
 
 
 class OcclusionMap:
-    """The nearest range seen in each direction from `camera` (3,), over `points` (N, 3), same frame."""
+    """The nearest range seen in each direction from `camera` (3,), over `points` (N, 3), same frame.
+
+    The cells form one dense grid over the seen directions' bounding box, so a lookup is an index, not a
+    search. Directions more than MAX_OFF_AXIS_DEG from the cloud's mean direction (along either image axis)
+    are left out: no depth camera sees that wide, and it bounds the grid (a query there gets NaN, no claim)."""
 
     def __init__(self, points: np.ndarray, camera, cell: float = OCCLUSION_CELL):
         self.camera = np.asarray(camera, dtype=np.float64).reshape(3)
@@ -48,23 +56,28 @@ class OcclusionMap:
         self.u = np.cross(self.axis, helper)
         self.u /= np.linalg.norm(self.u)
         self.v = np.cross(self.axis, self.u)
-        keys, ok = self._keys(rel)
-        keys, ranges = keys[ok], ranges[ok]
-        order = np.lexsort((ranges, keys))  # by cell, nearest first
-        keys, ranges = keys[order], ranges[order]
-        first = np.r_[True, keys[1:] != keys[:-1]] if len(keys) else np.zeros(0, dtype=bool)
-        self.keys, self.nearest = keys[first], ranges[first]
+        i, j, ok = self._cells(rel)
+        i, j, ranges = i[ok], j[ok], ranges[ok]
+        # One cell of NaN all round, where a query outside the seen directions is sent (no claim).
+        self.origin = np.array([i.min() - 1, j.min() - 1]) if len(i) else np.zeros(2, dtype=np.int64)
+        shape = (i.max() - i.min() + 3, j.max() - j.min() + 3) if len(i) else (1, 1)
+        self.nearest = np.full(shape, np.nan)  # NaN: nothing seen in that cell
+        flat = (i - self.origin[0]) * shape[1] + (j - self.origin[1])
+        order = np.lexsort((ranges, flat))  # by cell, nearest first
+        flat, ranges = flat[order], ranges[order]
+        first = np.r_[True, flat[1:] != flat[:-1]] if len(flat) else np.zeros(0, dtype=bool)
+        self.nearest.flat[flat[first]] = ranges[first]
 
-    def _keys(self, rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Each direction's cell as one int64, and whether it is in front of the camera's half-space."""
+    def _cells(self, rel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each direction's cell (i, j), and whether it lies within MAX_OFF_AXIS_DEG of the axis (so in front)."""
         forward = rel @ self.axis
         ok = forward > 1e-9
         safe = np.where(ok, forward, 1.0)
-        i = np.floor((rel @ self.u) / safe / self.cell)
-        j = np.floor((rel @ self.v) / safe / self.cell)
-        ok &= (np.abs(i) < 2**30) & (np.abs(j) < 2**30)
-        i, j = np.where(ok, i, 0).astype(np.int64), np.where(ok, j, 0).astype(np.int64)
-        return (i + 2**30) * 2**31 + (j + 2**30), ok
+        x, y = (rel @ self.u) / safe, (rel @ self.v) / safe
+        ok &= (np.abs(x) <= MAX_OFF_AXIS) & (np.abs(y) <= MAX_OFF_AXIS)
+        i = np.floor(np.where(ok, x, 0.0) / self.cell).astype(np.int64)
+        j = np.floor(np.where(ok, y, 0.0) / self.cell).astype(np.int64)
+        return i, j, ok
 
     def depth_behind(self, query: np.ndarray) -> np.ndarray:
         """(…,) metres each query point (…, 3) lies behind the nearest surface seen in its direction
@@ -72,13 +85,11 @@ class OcclusionMap:
         query = np.asarray(query, dtype=np.float64)
         shape = query.shape[:-1]
         rel = query.reshape(-1, 3) - self.camera
-        keys, ok = self._keys(rel)
-        out = np.full(len(rel), np.nan)
-        if len(self.keys):
-            at = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
-            found = ok & (self.keys[at] == keys)
-            out[found] = np.linalg.norm(rel[found], axis=1) - self.nearest[at[found]]
-        return out.reshape(shape)
+        i, j, ok = self._cells(rel)
+        rows, cols = self.nearest.shape
+        i = np.where(ok, np.clip(i - self.origin[0], 0, rows - 1), 0)  # off the map: to its NaN border
+        j = np.where(ok, np.clip(j - self.origin[1], 0, cols - 1), 0)
+        return (np.linalg.norm(rel, axis=1) - self.nearest[i, j]).reshape(shape)
 
     def swept_unseen(
         self,

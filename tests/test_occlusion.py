@@ -5,7 +5,7 @@ import pytest
 
 from model.geometry import Grasps
 from model.gripper import DEFAULT_GRIPPER, PRE_GRASP_BACKOFF
-from model.occlusion import OcclusionMap, finger_sweep
+from model.occlusion import MAX_OFF_AXIS_DEG, OCCLUSION_CELL, OcclusionMap, finger_sweep
 
 CAMERA = np.array([0.5, 0.0, 0.0])
 
@@ -56,3 +56,21 @@ def test_the_sweep_covers_both_fingers_from_the_tip_back_over_the_approach():
         round(inner + DEFAULT_GRIPPER.finger_thickness, 6),
     }
     assert (samples[:, 1] > 0).sum() == (samples[:, 1] < 0).sum()
+
+
+def test_a_wide_cloud_maps_a_bounded_grid_and_claims_nothing_beyond_it():
+    def sight(polar_deg, azimuth_deg=0.0):
+        """Unit directions from the camera, `polar_deg` off +z."""
+        polar, azimuth = np.broadcast_arrays(np.radians(polar_deg), np.radians(azimuth_deg))
+        return np.stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)], -1)
+
+    around = np.arange(0.0, 360.0, 1.0)
+    # Rings 69° and 85° off +z (so the map's axis is +z), and one point each 0°, 60° and 80° off it, all 10 cm away.
+    dirs = np.concatenate([sight(69.0, around), sight(85.0, around), sight(np.array([0.0, 60.0, 80.0]))])
+    occ = OcclusionMap(CAMERA + 0.1 * dirs, CAMERA)
+    side = 2 * np.tan(np.radians(MAX_OFF_AXIS_DEG)) / OCCLUSION_CELL + 2
+    assert max(occ.nearest.shape) <= side  # not the tangent of 85°, 4x as many cells a side
+    # Twice as far along those three directions: 10 cm behind what was seen at 0° and 60°; at 80°, no claim.
+    behind = occ.depth_behind(CAMERA + 0.2 * sight(np.array([0.0, 60.0, 80.0])))
+    assert behind[:2] == pytest.approx([0.1, 0.1], abs=1e-6)
+    assert np.isnan(behind[2])

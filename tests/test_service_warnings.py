@@ -26,9 +26,24 @@ def codes(http, cloud, **options) -> list[str]:
     return [w["code"] for w in warnings]
 
 
+def wide_box_on_a_sparse_table(seed: int = 0) -> np.ndarray:
+    """A 12 x 12 x 5 cm box seen from above on a table sampled sparsely around it, as a cloud cropped near
+    the objects is: the box's top face holds more points than the table, and everything else lies below it."""
+    rng = np.random.default_rng(seed)
+    top = np.column_stack([rng.uniform(-0.06, 0.06, (1500, 2)), np.full(1500, 0.05)])
+    u, h = rng.uniform(-0.06, 0.06, 1200), rng.uniform(0.0, 0.05, 1200)
+    side = np.repeat([0.06, -0.06], 600)
+    sides = np.concatenate([np.column_stack([side, u, h])[:600], np.column_stack([u, side, h])[600:]])
+    table = np.column_stack([rng.uniform(-0.2, 0.2, (3000, 2)), np.zeros(3000)])
+    table = table[(np.abs(table[:, :2]) > 0.06).any(axis=1)][:800]
+    return np.concatenate([top, sides, table]).astype(np.float32)
+
+
 def test_a_sound_scene_has_no_warnings(http):
     assert codes(http, CLOUD) == []
     assert codes(http, IN_CAMERA_FRAME, up=[0, 0, -1]) == []
+    # The largest plane is the box's top, not a table (it spans a third of the cloud): no claim about `up`.
+    assert codes(http, wide_box_on_a_sparse_table()) == []
 
 
 @pytest.mark.parametrize(

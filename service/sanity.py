@@ -20,11 +20,12 @@ MIN_SPREAD_M = 1e-4
 MIN_THICKNESS_M = 0.002
 # The largest plane counts as the supporting one when it holds at least this share of the points.
 SUPPORT_SHARE = 0.2
-# ... and only when it looks like a table: the points off it lie on one side of it (all but SUPPORT_OTHER_SIDE
-# of them), and its points span the cloud (5th-95th percentile extent along both in-plane axes at least
-# SUPPORT_SPAN of the whole cloud's). Else it is an object's top face or a plane through a pile's tops, with a
-# sparse table margin around it, and says nothing about `up` (on the evaluator's own tray and table scenes,
-# such planes spanned at most 0.66 of the cloud with one side clear, the tables at least 1.1).
+# ... and only when it looks like a table with things on it: the points off it lie on one side of it (all but
+# SUPPORT_OTHER_SIDE of them); its points span the cloud (5th-95th percentile extent along both in-plane axes
+# at least SUPPORT_SPAN of the whole cloud's) and those off it do not. Else it is an object's top face or a
+# plane through a pile's tops, with a sparse table margin around it (on the evaluator's tray and table scenes,
+# such planes spanned at most 0.66 of the cloud with one side clear, the tables at least 1.1), or a tray's rim
+# with the table under it, and says nothing about `up`.
 SUPPORT_OTHER_SIDE = 0.05
 ON_PLANE = 0.01  # m: points this near the plane are on it
 SUPPORT_SPAN = 0.9
@@ -74,7 +75,9 @@ def check_cloud(points: np.ndarray, up, loc: list) -> list[dict]:
     height = points @ normal + offset
     on_plane = np.abs(height) <= ON_PLANE
     above = float(np.mean(height[~on_plane] > 0)) if not on_plane.all() else 1.0
-    if min(above, 1.0 - above) > SUPPORT_OTHER_SIDE or not spans_cloud(points, points[on_plane], normal):
+    if min(above, 1.0 - above) > SUPPORT_OTHER_SIDE:
+        return warnings
+    if not spans_cloud(points, points[on_plane], normal) or spans_cloud(points, points[~on_plane], normal):
         return warnings
     tilt = float(np.degrees(np.arccos(np.clip(normal @ up, -1, 1))))
     towards_objects = normal if above >= 0.5 else -normal
@@ -99,13 +102,15 @@ def check_cloud(points: np.ndarray, up, loc: list) -> list[dict]:
     return warnings
 
 
-def spans_cloud(points: np.ndarray, on_plane: np.ndarray, normal: np.ndarray) -> bool:
-    """Whether the plane's points `on_plane` span SUPPORT_SPAN of `points` along both axes in the plane."""
+def spans_cloud(points: np.ndarray, part: np.ndarray, normal: np.ndarray) -> bool:
+    """Whether `part` of `points` spans SUPPORT_SPAN of them along both axes of the plane with `normal`."""
     helper = np.eye(3)[np.argmin(np.abs(normal))]
     first = np.cross(normal, helper)
     first /= np.linalg.norm(first)
+    if not len(part):
+        return False
     for axis in (first, np.cross(normal, first)):
-        whole, plane = (np.percentile(p @ axis, [5, 95]) for p in (points, on_plane))
-        if plane[1] - plane[0] < SUPPORT_SPAN * (whole[1] - whole[0]):
+        whole, spanned = (np.percentile(p @ axis, [5, 95]) for p in (points, part))
+        if spanned[1] - spanned[0] < SUPPORT_SPAN * (whole[1] - whole[0]):
             return False
     return True

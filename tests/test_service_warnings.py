@@ -39,11 +39,30 @@ def wide_box_on_a_sparse_table(seed: int = 0) -> np.ndarray:
     return np.concatenate([top, sides, table]).astype(np.float32)
 
 
+def flat_box_in_a_tray(seed: int = 0) -> np.ndarray:
+    """A 3 cm tray (1 cm walls round a 30 cm square) on a sparsely seen table, holding an 8 cm box as tall as its
+    walls, seen from above: the plane through the walls' tops and the box's top holds the most points."""
+    rng = np.random.default_rng(seed)
+
+    def square(n, lo, hi, z):  # n points on the horizontal rectangle lo..hi at height z
+        return np.column_stack([rng.uniform(lo, hi, (n, 2)), np.full(n, z)])
+
+    table = square(1500, -0.2, 0.2, 0.0)
+    rims = [square(600, (-0.15, -0.15), (0.15, -0.14), 0.03), square(600, (-0.15, 0.14), (0.15, 0.15), 0.03)]
+    rims += [square(600, (-0.15, -0.15), (-0.14, 0.15), 0.03), square(600, (0.14, -0.15), (0.15, 0.15), 0.03)]
+    walls = np.column_stack([rng.uniform(-0.14, 0.14, 800), np.repeat([-0.14, 0.14], 400), rng.uniform(0, 0.03, 800)])
+    box = square(800, -0.04, 0.04, 0.03)
+    sides = np.column_stack([np.repeat([-0.04, 0.04], 200), rng.uniform(-0.04, 0.04, 400), rng.uniform(0, 0.03, 400)])
+    return np.concatenate([table, *rims, walls, box, sides]).astype(np.float32)
+
+
 def test_a_sound_scene_has_no_warnings(http):
     assert codes(http, CLOUD) == []
     assert codes(http, IN_CAMERA_FRAME, up=[0, 0, -1]) == []
     # The largest plane is the box's top, not a table (it spans a third of the cloud): no claim about `up`.
     assert codes(http, wide_box_on_a_sparse_table()) == []
+    # The largest plane is the tray's rim, with the table under it: no claim either.
+    assert codes(http, flat_box_in_a_tray()) == []
 
 
 @pytest.mark.parametrize(

@@ -261,9 +261,9 @@ class CloudWarning(BaseModel):
     code: Literal["millimetres", "planar", "up_tilted", "up_reversed", "backed_off", "collision_budget_spent"] = Field(
         description="millimetres: the cloud is over 20 m across (coordinates must be metres). planar: the cloud "
         "is a surface under 2 mm thick with no object on it. up_tilted: the largest plane (at least 20% of the "
-        "points, with the points off it on one side and spanning the cloud: most likely the table) is more than 30° "
-        "from perpendicular to `up`, e.g. a camera-frame cloud posted without `up`. up_reversed: the points off "
-        "that plane lie below it along `up`. backed_off: with "
+        "points, judged only when it looks like a table: it spans the cloud, and the points off it lie on one side "
+        "and within its extent) is more than 30° from perpendicular to `up`, e.g. a camera-frame cloud posted "
+        "without `up`. up_reversed: the points off that plane lie below it along `up`. backed_off: with "
         "collision_check no candidate was free, so the grasps are candidates moved back along their approach "
         "(by 5 mm, 1, 2 or 3 cm, the first that gives any) that still hold points between the fingers: a flat object "
         "on a table, which the object then sits less deep in. collision_budget_spent: the collision check's "

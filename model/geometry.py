@@ -122,6 +122,14 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     return R
 
 
+def plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit axes (u, v) that with the unit `normal` make a right-handed frame (u × v = normal)."""
+    helper = np.eye(3)[np.argmin(np.abs(normal))]  # the world axis least along the normal
+    u = np.cross(normal, helper)
+    u /= np.linalg.norm(u)
+    return u, np.cross(normal, u)
+
+
 def rotation_from_approach_closing(approach: np.ndarray, closing: np.ndarray) -> np.ndarray:
     """Grasp rotation with x = approach and y = closing (closing is orthogonalised against x)."""
     x = np.asarray(approach, dtype=np.float64)

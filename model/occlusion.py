@@ -8,8 +8,8 @@ meet something there; farther behind, the space is more likely empty (objects a 
 few centimetres deep), and a far finger of a grasp across an object sits there by design.
 
 OcclusionMap bins the posted points by direction from the camera (a gnomonic projection about the
-cloud's mean direction, cells of OCCLUSION_CELL radians) and keeps each cell's nearest range, in a dense grid. A query
-point lies `depth_behind` metres behind the first surface on its line of sight (NaN where no point was
+cloud's mean direction, cells of OCCLUSION_CELL radians) and keeps each cell's nearest range in a dense grid.
+A query point lies `depth_behind` metres behind the first surface on its line of sight (NaN where no point was
 seen in its direction: nothing is known, so nothing is claimed). `finger_sweep` samples the space the
 two fingers sweep on their straight way in from the pre-grasp pose.
 """
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import Grasps
+from .geometry import Grasps, plane_axes
 from .gripper import DEFAULT_GRIPPER, PRE_GRASP_BACKOFF, GripperSpec
 
 # rad: cells of the range map. About 2 pixels of a 640×480 camera with a 45° field of view, so a dense
@@ -52,10 +52,7 @@ class OcclusionMap:
         mean = (rel / ranges[:, None]).sum(0) if len(rel) else np.array([0.0, 0.0, 1.0])
         norm = np.linalg.norm(mean)
         self.axis = mean / norm if norm > 0 else np.array([0.0, 0.0, 1.0])
-        helper = np.eye(3)[np.argmin(np.abs(self.axis))]
-        self.u = np.cross(self.axis, helper)
-        self.u /= np.linalg.norm(self.u)
-        self.v = np.cross(self.axis, self.u)
+        self.u, self.v = plane_axes(self.axis)
         i, j, ok = self._cells(rel)
         i, j, ranges = i[ok], j[ok], ranges[ok]
         # One cell of NaN all round, where a query outside the seen directions is sent (no claim).

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from model.geometry import plane_axes
+
 from .errors import invalid
 from .scene import find_plane
 
@@ -77,7 +79,11 @@ def check_cloud(points: np.ndarray, up, loc: list) -> list[dict]:
     above = float(np.mean(height[~on_plane] > 0)) if not on_plane.all() else 1.0
     if min(above, 1.0 - above) > SUPPORT_OTHER_SIDE:
         return warnings
-    if not spans_cloud(points, points[on_plane], normal) or spans_cloud(points, points[~on_plane], normal):
+    axes = plane_axes(normal)
+    whole = extents(points, axes)
+    if not (extents(points[on_plane], axes) >= SUPPORT_SPAN * whole).all():  # not a table: a face, a pile's tops
+        return warnings
+    if (extents(points[~on_plane], axes) >= SUPPORT_SPAN * whole).all():  # a tray's rim, with the table under it
         return warnings
     tilt = float(np.degrees(np.arccos(np.clip(normal @ up, -1, 1))))
     towards_objects = normal if above >= 0.5 else -normal
@@ -102,15 +108,8 @@ def check_cloud(points: np.ndarray, up, loc: list) -> list[dict]:
     return warnings
 
 
-def spans_cloud(points: np.ndarray, part: np.ndarray, normal: np.ndarray) -> bool:
-    """Whether `part` of `points` spans SUPPORT_SPAN of them along both axes of the plane with `normal`."""
-    helper = np.eye(3)[np.argmin(np.abs(normal))]
-    first = np.cross(normal, helper)
-    first /= np.linalg.norm(first)
-    if not len(part):
-        return False
-    for axis in (first, np.cross(normal, first)):
-        whole, spanned = (np.percentile(p @ axis, [5, 95]) for p in (points, part))
-        if spanned[1] - spanned[0] < SUPPORT_SPAN * (whole[1] - whole[0]):
-            return False
-    return True
+def extents(points: np.ndarray, axes) -> np.ndarray:
+    """(len(axes),) the 5th-95th percentile extent of `points` along each axis; 0 for no points."""
+    if not len(points):
+        return np.zeros(len(axes))
+    return np.array([np.subtract(*np.percentile(points @ axis, [95, 5])) for axis in axes])
